@@ -1,0 +1,1 @@
+"""CAT Studio: the studio app (CLI, UI, loop, assist modes, telemetry, recorder)."""

@@ -1,0 +1,1 @@
+"""The learning core: dataset, CRP model, training, runtime policy."""

@@ -1,0 +1,71 @@
+"""Objects, task scenes and scripted operators.
+
+`SCENES` maps a task name to "module:Class"; modules import on first use, so
+asking for one scene does not build the others. Each scene module also
+defines `OPERATORS: dict[str, type[Operator]]` for its task.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from hands.errors import CatStudioError
+from scenes.base import Operator, OperatorCommand, Scene, SceneCommand
+
+SCENES: dict[str, str] = {
+    "grasp": "scenes.grasp:GraspScene",
+    "free_space": "scenes.grasp:FreeSpaceScene",
+    "cup_stack": "scenes.cup_stack:CupStackScene",
+    "bottle_hold": "scenes.bottle_hold:BottleHoldScene",
+    "board_wipe": "scenes.board_wipe:BoardWipeScene",
+    "card_pick": "scenes.card_pick:CardPickScene",
+}
+
+
+class UnknownSceneError(CatStudioError, KeyError):
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def _load(target: str):
+    module, cls = target.split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def scene_class(name: str) -> type[Scene]:
+    try:
+        return _load(SCENES[name])
+    except KeyError:
+        raise UnknownSceneError(f"unknown task {name!r}; available: {', '.join(SCENES)}") from None
+
+
+def make_scene(name: str, seed: int = 0, **kwargs) -> Scene:
+    """Build task `name` and reset it with `seed`. kwargs go to the scene's constructor."""
+    scene = scene_class(name)(**kwargs)
+    scene.reset(seed)
+    return scene
+
+
+def make_operator(kind: str, scene: Scene) -> Operator:
+    """The scripted operator `kind` ("demonstrator", "novice", "skilled") for `scene`'s task."""
+    module = importlib.import_module(SCENES[scene.name].split(":")[0])
+    table: dict[str, type[Operator]] = module.OPERATORS
+    try:
+        return table[kind]()
+    except KeyError:
+        raise UnknownSceneError(
+            f"task {scene.name} has no operator {kind!r}; available: {', '.join(table)}"
+        ) from None
+
+
+__all__ = [
+    "SCENES",
+    "Operator",
+    "OperatorCommand",
+    "Scene",
+    "SceneCommand",
+    "UnknownSceneError",
+    "make_operator",
+    "make_scene",
+    "scene_class",
+]

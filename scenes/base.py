@@ -1,0 +1,88 @@
+"""The contracts every task scene and scripted operator follows.
+
+A scene owns one `SimHand` (with the objects of its task in the same MuJoCo
+model) and advances one control period per `step`. Its metrics come from
+simulation state only, never from what an operator intended.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SceneCommand:
+    """What goes to the hardware this tick.
+
+    q_ref:      (n,) rad, hand joint target actually sent (the CRP when assisted)
+    wrist_pos:  (3,) m, wrist target in the world frame
+    wrist_quat: (4,) wxyz, wrist target orientation
+    """
+
+    q_ref: np.ndarray
+    wrist_pos: np.ndarray
+    wrist_quat: np.ndarray
+
+
+@dataclass(frozen=True)
+class OperatorCommand:
+    """What the (scripted or human) operator asks for this tick: `q_cmd` is the CRP label."""
+
+    q_cmd: np.ndarray
+    wrist_pos: np.ndarray
+    wrist_quat: np.ndarray
+
+
+class Scene(abc.ABC):
+    """One task in simulation. Subclasses set `name`, `hand_name`, `time_limit` (s)."""
+
+    name: str
+    hand_name: str
+    time_limit: float
+    object_name: str | None = None
+
+    @abc.abstractmethod
+    def reset(self, seed: int) -> None:
+        """Rebuild the initial state for this seed (deterministic)."""
+
+    @abc.abstractmethod
+    def step(self, cmd: SceneCommand) -> None:
+        """Send `cmd` and advance one control period."""
+
+    @property
+    @abc.abstractmethod
+    def done(self) -> bool:
+        """True once the task succeeded, failed for good, or ran past `time_limit`."""
+
+    @abc.abstractmethod
+    def metrics(self) -> dict:
+        """Task metrics from simulation state (JSON-serialisable)."""
+
+    @abc.abstractmethod
+    def observation(self) -> dict:
+        """What a person watching could see: object poses, deformation, hand state."""
+
+    def goal_pose(self) -> np.ndarray:
+        """(9,) task-level goal / object pose: position + 6D rotation (policy tasks)."""
+        raise NotImplementedError(f"scene {self.name} has no task-level goal pose")
+
+
+class Operator(abc.ABC):
+    """A scripted operator: produces the command stream at the control rate.
+
+    `privileged` operators (the demonstrator) may read sim-only data such as
+    contact forces, standing in for a person's visual judgement; evaluation
+    operators (novice, skilled) must not.
+    """
+
+    name: str
+    privileged: bool = False
+
+    @abc.abstractmethod
+    def reset(self, scene: Scene, seed: int) -> None: ...
+
+    @abc.abstractmethod
+    def act(self, scene: Scene) -> OperatorCommand: ...
