@@ -230,8 +230,8 @@ def _dex3_spec(side: str) -> HandSpec:
     current = CurrentModel(
         k_tau=(1.0,) * n,  # the channel is tau_est, already in N*m
         offset=tuple(np.round(rng.uniform(-0.01, 0.01, n), 4)),
-        viscous=tuple(np.round(rng.uniform(0.02, 0.04, n), 4)),  # N*m per rad/s
-        coulomb=tuple(np.round(rng.uniform(0.01, 0.02, n), 4)),  # N*m
+        viscous=tuple(np.round(rng.uniform(0.005, 0.01, n), 4)),  # N*m per rad/s
+        coulomb=tuple(np.round(rng.uniform(0.005, 0.01, n), 4)),  # N*m
         noise_std=0.004,
         spike_prob=0.002,
         spike_scale=0.3,

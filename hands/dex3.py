@@ -1,0 +1,191 @@
+"""Unitree Dex3-1 over DDS (CycloneDDS): `Dex3Hand(config=Dex3Config(side="left", iface="eth0"))`.
+
+Publishes `HandCmd_` on rt/dex3/<side>/cmd and reads `HandState_` from
+rt/dex3/<side>/state (types in `hands.dex3_types`, wire-compatible with
+Unitree SDK2). Motor i is joint i of the spec (thumb_0 .. index_1).
+
+- current channel: `tau_est` (N*m), as the spec's current_unit says;
+- each command carries kp/kd from the spec (or the config) and the mode
+  byte id | status 0x01 << 4 with the timeout bit clear;
+- targets are clipped to the limits *as float32*, so the value on the wire
+  never rounds outside a limit;
+- `read()` returns the newest state; one older than `stale_after_s` counts
+  in stats['stale_reads'], none for `lost_after_s` raises HandError and
+  holds the hand (the last safe target is sent once more, then command()
+  raises);
+- `close()` sends a safe stop (timeout bit set, kp = kd = 0) and is idempotent.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from hands import dex3_types as t
+from hands.base import Hand, HandState
+from hands.errors import HandError, SpecMismatchError
+from hands.spec import HandSpec, get_hand
+
+
+@dataclass(frozen=True)
+class Dex3Config:
+    """side: "left" | "right"; iface: network interface to the hand (None: CycloneDDS defaults);
+    domain_id: DDS domain (Unitree uses 0); kp/kd: None takes the spec's gains (N*m/rad, N*m*s/rad);
+    connect_timeout_s: wait for the first state; stale_after_s / lost_after_s: see module doc."""
+
+    side: str = "left"
+    iface: str | None = None
+    domain_id: int = 0
+    kp: tuple[float, ...] | None = None
+    kd: tuple[float, ...] | None = None
+    connect_timeout_s: float = 2.0
+    stale_after_s: float = 0.1
+    lost_after_s: float = 0.5
+    safe_stop_repeats: int = 3
+
+
+def float32_inside(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """q (n,) as float32, each value nudged one ulp inward where float32 rounding left [lower, upper]."""
+    q32 = np.clip(q, lower, upper).astype(np.float32)
+    hi = q32.astype(np.float64) > upper
+    q32[hi] = np.nextafter(q32[hi], np.float32(-np.inf))
+    lo = q32.astype(np.float64) < lower
+    q32[lo] = np.nextafter(q32[lo], np.float32(np.inf))
+    return q32
+
+
+class Dex3Hand(Hand):
+    """`Hand` over Unitree's DDS topics for one Dex3-1."""
+
+    def __init__(self, spec: HandSpec | None = None, config: Dex3Config = Dex3Config()) -> None:
+        from cyclonedds.core import Qos
+        from cyclonedds.domain import DomainParticipant
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.qos import Policy
+        from cyclonedds.sub import DataReader
+        from cyclonedds.topic import Topic
+        from cyclonedds.util import duration
+
+        self.spec = spec if spec is not None else get_hand(f"dex3_{config.side}")
+        if self.spec.name != f"dex3_{config.side}":
+            raise SpecMismatchError(f"Dex3Hand: spec {self.spec.name} does not match side {config.side!r}")
+        n = self.spec.n_joints
+        if n != t.N_MOTORS:
+            raise SpecMismatchError(
+                f"Dex3Hand: spec {self.spec.name} has {n} joints, the hand has {t.N_MOTORS}"
+            )
+        self.config = config
+        self.kp = np.asarray(config.kp if config.kp is not None else self.spec.kp, dtype=np.float64)
+        self.kd = np.asarray(config.kd if config.kd is not None else self.spec.kd, dtype=np.float64)
+        for name, g in (("kp", self.kp), ("kd", self.kd)):
+            if g.shape != (n,) or not np.all(np.isfinite(g)) or np.any(g < 0):
+                raise ValueError(f"Dex3Config.{name} must be {n} finite values >= 0, got {g.tolist()}")
+        self.stats: dict[str, int] = dict.fromkeys(("ticks", "reads", "states", "stale_reads", "writes"), 0)
+        self._closed = False
+        self._held: HandError | None = None
+        self._where = (
+            f"{t.state_topic(config.side)} (DDS domain {config.domain_id}, iface {config.iface or 'default'})"
+        )
+        t.open_domain(config.domain_id, t.dds_config(config.iface))
+        self._dp = DomainParticipant(config.domain_id)
+        # A reliable writer and a best-effort reader match peers of either kind (Unitree's included).
+        wqos = Qos(Policy.Reliability.Reliable(duration(milliseconds=10)), Policy.History.KeepLast(1))
+        rqos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1))
+        self._writer = DataWriter(self._dp, Topic(self._dp, t.cmd_topic(config.side), t.HandCmd_), qos=wqos)
+        self._reader = DataReader(
+            self._dp, Topic(self._dp, t.state_topic(config.side), t.HandState_), qos=rqos
+        )
+        self._last: HandState | None = None
+        self._last_rx = 0.0
+        self._last_sent: np.ndarray | None = None
+        deadline = time.monotonic() + config.connect_timeout_s
+        while self._poll() is None:
+            if time.monotonic() > deadline:
+                self._closed = True
+                raise HandError(
+                    f"Dex3 {config.side}: no HandState_ on {self._where} within "
+                    f"{config.connect_timeout_s:.1f} s (hand powered? right side, interface and domain?)"
+                )
+            time.sleep(0.005)
+
+    def _poll(self) -> HandState | None:
+        """Take every waiting sample, keep the newest."""
+        samples = self._reader.take(N=16)
+        if samples:
+            msg = samples[-1]
+            if len(msg.motor_state) < t.N_MOTORS:
+                raise SpecMismatchError(
+                    f"Dex3 {self.config.side}: HandState_ has {len(msg.motor_state)} motor states, "
+                    f"expected {t.N_MOTORS}"
+                )
+            ms = msg.motor_state[: t.N_MOTORS]
+            now = time.monotonic()
+            self._last = HandState(
+                stamp=now,
+                q=np.array([m.q for m in ms], dtype=np.float64),
+                dq=np.array([m.dq for m in ms], dtype=np.float64),
+                current=np.array([m.tau_est for m in ms], dtype=np.float64),
+            )
+            self._last_rx = now
+            self.stats["states"] += len(samples)
+        return self._last
+
+    def _check_alive(self) -> None:
+        if self._held is not None:
+            raise self._held
+        if self._closed:
+            raise HandError(f"Dex3 {self.config.side} is closed")
+
+    def read(self) -> HandState:
+        self._check_alive()
+        state = self._poll()
+        self.stats["reads"] += 1
+        age = time.monotonic() - self._last_rx
+        if age > self.config.lost_after_s:
+            self._held = HandError(
+                f"Dex3 {self.config.side}: no HandState_ on {self._where} for {age:.2f} s; "
+                "the hand is held at its last safe target"
+            )
+            if self._last_sent is not None:
+                self._publish(self._last_sent, self.kp, self.kd, timeout=False)
+            raise self._held
+        if age > self.config.stale_after_s:
+            self.stats["stale_reads"] += 1
+        return state
+
+    def _publish(self, q32: np.ndarray, kp: np.ndarray, kd: np.ndarray, *, timeout: bool) -> None:
+        cmds = [
+            t.MotorCmd_(
+                mode=t.mode_byte(i, t.STATUS_ENABLED, timeout=timeout),
+                q=float(q32[i]),
+                dq=0.0,
+                tau=0.0,
+                kp=float(kp[i]),
+                kd=float(kd[i]),
+            )
+            for i in range(t.N_MOTORS)
+        ]
+        self._writer.write(t.HandCmd_(motor_cmd=cmds))
+        self.stats["writes"] += 1
+
+    def command(self, q_ref: np.ndarray) -> np.ndarray:
+        self._check_alive()
+        q = self._checked_target(q_ref)
+        q32 = float32_inside(q, self.spec.lower_array, self.spec.upper_array)
+        self._publish(q32, self.kp, self.kd, timeout=False)
+        self._last_sent = q32
+        self.stats["ticks"] += 1
+        return q32.astype(np.float64)
+
+    def close(self) -> None:
+        """Safe stop: timeout bit set and kp = kd = 0 on every motor (sent a few times: best effort QoS)."""
+        if self._closed:
+            return
+        self._closed = True
+        q = self._last_sent if self._last_sent is not None else np.zeros(t.N_MOTORS, dtype=np.float32)
+        zeros = np.zeros(t.N_MOTORS)
+        for _ in range(self.config.safe_stop_repeats):
+            self._publish(q, zeros, zeros, timeout=True)
+            time.sleep(0.005)
