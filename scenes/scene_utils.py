@@ -1,0 +1,516 @@
+"""Shared helpers for task scenes built on `hands.models.build_hand_mjspec`.
+
+Building (on an `mujoco.MjSpec`, before compiling):
+  `add_table`, `add_lights`, `add_object(mjspec, obj, name, pos)` -> `PlacedObject`.
+After compiling (on the `mujoco.MjModel`):
+  `BoundObject(model, placed)` reads/writes an object's pose, mass and pad compression;
+  `Deformation(bound, hand_bodies)` tracks the peak hand contact force on a fragile
+  object and applies its permanent set (pads sink in, colour turns red);
+  `hand_body_ids(model, spec)`, `contact_normal_forces(...)`.
+Pose helpers: `rot6d(quat)`, `pose9(pos, quat)`, `quat_mul`, `quat_from_axis_angle`,
+`yaw_quat`, `quat_to_mat`.
+
+Frames: world z up; table top at z = `TABLE_TOP` (0). Quaternions are wxyz.
+Contact bits: cores use contype=1/conaffinity=1 (collide with everything on
+bit 1, MuJoCo's default); pads use contype=2/conaffinity=1, so pads touch
+the hand, the table and other cores but never each other (no pad jitter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from hands.spec import HandSpec
+from scenes.objects import PAD_THICKNESS, ObjectSpec, ObjectSpecError
+
+TABLE_TOP = 0.0  # m, world z of the table surface
+PAD_DAMPING_RATIO = 0.7
+MIN_PAD_MASS = 0.0005  # kg
+# A pad is an explicit spring; keep omega * dt <= 1/sqrt(1.5) so the integrator stays stable.
+PAD_STABILITY = 1.5
+DEFORMED_SET = 0.0005  # m of permanent set above which an object counts as deformed
+ROLLING_FRICTION = 0.01  # m, on the cores of round objects
+RED = np.array([0.85, 0.1, 0.1, 1.0])
+
+
+# --- rotations ---------------------------------------------------------------
+def quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """(4,) wxyz -> (3, 3) rotation matrix."""
+    mat = np.zeros(9)
+    q = np.asarray(quat, dtype=np.float64)
+    mujoco.mju_quat2Mat(mat, q / np.linalg.norm(q))
+    return mat.reshape(3, 3)
+
+
+def rot6d(quat: np.ndarray) -> np.ndarray:
+    """(4,) wxyz -> (6,) continuous 6D rotation: the first two columns of R, column after column."""
+    r = quat_to_mat(quat)
+    return np.concatenate([r[:, 0], r[:, 1]])
+
+
+def pose9(pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """(3,) m position + (4,) wxyz -> (9,) [position, rot6d]."""
+    return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d(quat)])
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b, wxyz."""
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
+    return out
+
+
+def quat_from_axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation of `angle` rad about `axis` (3,), wxyz."""
+    out = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(out, np.asarray(axis, dtype=np.float64), float(angle))
+    return out
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """Rotation about world z by `yaw` rad, wxyz."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+# --- building ----------------------------------------------------------------
+def add_table(mjspec: mujoco.MjSpec, half_size=(0.4, 0.4, 0.02), center_xy=(0.0, 0.0)) -> None:
+    """A static table whose top is at z = TABLE_TOP. half_size in m."""
+    mjspec.worldbody.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=list(half_size),
+        pos=[center_xy[0], center_xy[1], TABLE_TOP - half_size[2]],
+        rgba=[0.45, 0.35, 0.25, 1.0],
+        friction=[0.8, 0.005, 0.0001],
+    )
+
+
+def add_lights(mjspec: mujoco.MjSpec) -> None:
+    """One key light from above and a fill light, enough for offscreen renders and the viewer."""
+    mjspec.worldbody.add_light(name="key_light", pos=[0.3, -0.3, 1.2], dir=[-0.25, 0.25, -1.0])
+    mjspec.worldbody.add_light(name="fill_light", pos=[-0.5, 0.5, 1.0], dir=[0.5, -0.5, -1.0])
+
+
+@dataclass(frozen=True)
+class PlacedObject:
+    """Names of what `add_object` added: the core body (with a free joint) and its pads."""
+
+    name: str
+    spec: ObjectSpec
+    core_body: str
+    free_joint: str
+    pad_bodies: tuple[str, ...]
+    pad_joints: tuple[str, ...]
+    pad_mass: float  # kg each
+
+
+def pad_mass_for(obj: ObjectSpec, physics_hz: float) -> float:
+    """kg: the smallest pad mass that keeps the pad spring stable at this physics rate."""
+    dt = 1.0 / physics_hz
+    return max(MIN_PAD_MASS, PAD_STABILITY * obj.stiffness * dt * dt)
+
+
+def _pad_layout(obj: ObjectSpec) -> list[tuple[float, float, tuple[float, float, float]]]:
+    """Per pad: (angle rad about z, radial distance of the pad body centre, box half-size)."""
+    t = PAD_THICKNESS
+    n = obj.n_pads
+    if obj.shape == "box":
+        if n != 4:
+            raise ObjectSpecError(f"object {obj.name}: a box has 4 pads (one per side face), found {n}")
+        hx, hy, hz = obj.size
+        return [
+            (0.0, hx - t / 2, (t / 2, 0.9 * (hy - t), 0.85 * hz)),
+            (np.pi / 2, hy - t / 2, (t / 2, 0.9 * (hx - t), 0.85 * hz)),
+            (np.pi, hx - t / 2, (t / 2, 0.9 * (hy - t), 0.85 * hz)),
+            (3 * np.pi / 2, hy - t / 2, (t / 2, 0.9 * (hx - t), 0.85 * hz)),
+        ]
+    if obj.shape == "cylinder":
+        rx = ry = obj.size[0]
+        hh = 0.85 * obj.size[1]
+    elif obj.shape == "sphere":
+        rx = ry = obj.size[0]
+        hh = 0.6 * obj.size[0]
+    else:  # ellipsoid
+        rx, ry = obj.size[0], obj.size[1]
+        hh = 0.6 * obj.size[2]
+    pads = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        r = 1.0 / np.sqrt((np.cos(a) / rx) ** 2 + (np.sin(a) / ry) ** 2)
+        half_w = 0.95 * (r - t) * np.tan(np.pi / n)
+        pads.append((a, r - t / 2, (t / 2, half_w, hh)))
+    return pads
+
+
+_GEOM = {
+    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+    "box": mujoco.mjtGeom.mjGEOM_BOX,
+}
+
+
+def add_object(
+    mjspec: mujoco.MjSpec,
+    obj: ObjectSpec,
+    name: str,
+    pos,
+    quat=(1.0, 0.0, 0.0, 0.0),
+    physics_hz: float = 600.0,
+) -> PlacedObject:
+    """Add `obj` as a free body named `name` at `pos` (m, world) to the worldbody.
+
+    Soft objects get `obj.n_pads` pads on radial slide joints (spring
+    `obj.stiffness` N/m, range [-travel, 0]: negative = pressed in). The pad
+    masses come out of `obj.mass`, so the total mass stays `obj.mass`.
+    """
+    size = list(obj.core_size) + [0.0] * (3 - len(obj.core_size))
+    friction = [obj.friction, 0.005, 0.0001]
+    core = mjspec.worldbody.add_body(name=name, pos=list(pos), quat=list(quat))
+    free = core.add_freejoint(name=f"{name}_free")
+    pads, joints = [], []
+    m_pad = pad_mass_for(obj, physics_hz) if obj.soft else 0.0
+    core_mass = obj.mass - m_pad * (obj.n_pads if obj.soft else 0)
+    if core_mass < 0.2 * obj.mass:
+        raise ObjectSpecError(
+            f"object {obj.name}: pads need {m_pad * obj.n_pads:.4f} kg for stability at "
+            f"{physics_hz} Hz but the object weighs {obj.mass} kg; lower stiffness or n_pads"
+        )
+    round_ = obj.shape in ("sphere", "ellipsoid")
+    core.add_geom(
+        name=f"{name}_core",
+        type=_GEOM[obj.shape],
+        size=size,
+        rgba=list(obj.rgba),
+        # Rolling friction (m) keeps round objects from rolling off at the slightest touch.
+        friction=[obj.friction, 0.005, ROLLING_FRICTION] if round_ else friction,
+        condim=6 if round_ else 4,
+        mass=core_mass,
+        contype=1,
+        conaffinity=1,
+    )
+    if obj.soft:
+        damping = 2 * PAD_DAMPING_RATIO * np.sqrt(obj.stiffness * m_pad)
+        for i, (angle, radius, half) in enumerate(_pad_layout(obj)):
+            pad = core.add_body(
+                name=f"{name}_pad{i}",
+                pos=[radius * np.cos(angle), radius * np.sin(angle), 0.0],
+                quat=list(yaw_quat(angle)),
+            )
+            pad.add_joint(
+                name=f"{name}_pad{i}_slide",
+                type=mujoco.mjtJoint.mjJNT_SLIDE,
+                axis=[1.0, 0.0, 0.0],
+                stiffness=obj.stiffness,
+                damping=damping,
+                springref=0.0,
+                limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+                range=[-obj.travel, 0.0],
+            )
+            pad.add_geom(
+                name=f"{name}_pad{i}_geom",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=list(half),
+                rgba=list(obj.rgba),
+                friction=friction,
+                condim=4,
+                mass=m_pad,
+                contype=2,
+                conaffinity=1,
+            )
+            pads.append(f"{name}_pad{i}")
+            joints.append(f"{name}_pad{i}_slide")
+    return PlacedObject(name, obj, name, free.name, tuple(pads), tuple(joints), m_pad)
+
+
+# --- after compiling ----------------------------------------------------------
+def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
+    i = mujoco.mj_name2id(model, kind, name)
+    if i < 0:
+        raise ObjectSpecError(f"compiled model has no {kind.name.removeprefix('mjOBJ_').lower()} {name!r}")
+    return i
+
+
+class BoundObject:
+    """A placed object's handles in a compiled model: pose, mass, pad compression."""
+
+    def __init__(self, model: mujoco.MjModel, placed: PlacedObject):
+        self.placed = placed
+        self.spec = placed.spec
+        self.name = placed.name
+        self.body = _id(model, mujoco.mjtObj.mjOBJ_BODY, placed.core_body)
+        jnt = _id(model, mujoco.mjtObj.mjOBJ_JOINT, placed.free_joint)
+        self.qpos_adr = int(model.jnt_qposadr[jnt])
+        self.dof_adr = int(model.jnt_dofadr[jnt])
+        self.pad_joints = np.array([_id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in placed.pad_joints], int)
+        self.pad_qpos = (
+            model.jnt_qposadr[self.pad_joints].astype(int) if len(self.pad_joints) else np.zeros(0, int)
+        )
+        self.pad_dof = (
+            model.jnt_dofadr[self.pad_joints].astype(int) if len(self.pad_joints) else np.zeros(0, int)
+        )
+        self.bodies = np.array(
+            [self.body] + [_id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in placed.pad_bodies]
+        )
+        self.geoms = np.flatnonzero(np.isin(model.geom_bodyid, self.bodies))
+        self.core_geom = _id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{placed.name}_core")
+        self.base_mass = float(model.body_mass[self.body])
+        self.base_inertia = model.body_inertia[self.body].copy()
+
+    def pos(self, data: mujoco.MjData) -> np.ndarray:
+        """(3,) m, world position of the core."""
+        return data.qpos[self.qpos_adr : self.qpos_adr + 3].copy()
+
+    def quat(self, data: mujoco.MjData) -> np.ndarray:
+        """(4,) wxyz, world orientation of the core."""
+        return data.qpos[self.qpos_adr + 3 : self.qpos_adr + 7].copy()
+
+    def velocity(self, data: mujoco.MjData) -> np.ndarray:
+        """(6,) linear (m/s, world) and angular (rad/s, local) velocity of the core."""
+        return data.qvel[self.dof_adr : self.dof_adr + 6].copy()
+
+    def pose9(self, data: mujoco.MjData) -> np.ndarray:
+        return pose9(self.pos(data), self.quat(data))
+
+    def set_pose(self, data: mujoco.MjData, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+        """Teleport the object (call mj_forward afterwards); zeroes its velocity and pad state."""
+        data.qpos[self.qpos_adr : self.qpos_adr + 3] = pos
+        data.qpos[self.qpos_adr + 3 : self.qpos_adr + 7] = quat
+        data.qvel[self.dof_adr : self.dof_adr + 6] = 0.0
+        data.qpos[self.pad_qpos] = 0.0
+        data.qvel[self.pad_dof] = 0.0
+
+    def compression(self, data: mujoco.MjData) -> np.ndarray:
+        """(n_pads,) m, how far each pad is pressed in (>= 0)."""
+        return -data.qpos[self.pad_qpos].copy()
+
+    def set_core_mass(self, model: mujoco.MjModel, mass: float) -> None:
+        """Set the core's mass (kg), scaling its inertia with it (e.g. water poured in)."""
+        if mass <= 0:
+            raise ValueError(f"object {self.name}: core mass must be > 0, got {mass}")
+        model.body_mass[self.body] = mass
+        model.body_inertia[self.body] = self.base_inertia * (mass / self.base_mass)
+
+    def total_mass(self, model: mujoco.MjModel) -> float:
+        return float(model.body_mass[self.bodies].sum())
+
+
+def hand_body_ids(model: mujoco.MjModel, spec: HandSpec) -> np.ndarray:
+    """Bodies of the hand: the subtree of the deepest common ancestor of the hand's joints (the palm)."""
+    chains = []
+    for jname in spec.joint_names:
+        body = int(model.jnt_bodyid[_id(model, mujoco.mjtObj.mjOBJ_JOINT, jname)])
+        chain = []
+        while body != 0:
+            chain.append(body)
+            body = int(model.body_parentid[body])
+        chains.append(chain[::-1])  # root first
+    common = 0
+    for level in zip(*chains):
+        if len(set(level)) != 1:
+            break
+        common = level[0]
+    if common == 0:
+        raise ObjectSpecError(f"hand {spec.name}: its joints share no body below the world")
+    inside = np.zeros(model.nbody, bool)
+    inside[common] = True
+    for b in range(common + 1, model.nbody):  # MuJoCo orders bodies parent-before-child
+        inside[b] = inside[model.body_parentid[b]]
+    return np.flatnonzero(inside)
+
+
+def contact_normal_forces(
+    model: mujoco.MjModel, data: mujoco.MjData, bodies_a: np.ndarray, bodies_b: np.ndarray
+) -> np.ndarray:
+    """(k,) N, normal force of every active contact between a body in `bodies_a` and one in `bodies_b`."""
+    n = data.ncon
+    if n == 0:
+        return np.zeros(0)
+    geom = data.contact.geom[:n]
+    b1 = model.geom_bodyid[geom[:, 0]]
+    b2 = model.geom_bodyid[geom[:, 1]]
+    hit = (np.isin(b1, bodies_a) & np.isin(b2, bodies_b)) | (np.isin(b2, bodies_a) & np.isin(b1, bodies_b))
+    out = np.zeros(6)
+    forces = []
+    for i in np.flatnonzero(hit):
+        mujoco.mj_contactForce(model, data, int(i), out)
+        forces.append(abs(out[0]))
+    return np.asarray(forces)
+
+
+class Deformation:
+    """Permanent deformation of one object from the peak hand contact force on it.
+
+    Every `update` reads the largest normal force between the hand and the
+    object. Above `yield_force` the permanent set grows to
+    (peak - yield) * plastic_per_newton (m), never shrinking; it shifts the
+    pads' spring rest position inward (the object visibly squashes and keeps a
+    lower, deformed stiffness range) and blends the colour to red. Objects
+    without a yield force only record the peak force.
+    """
+
+    def __init__(self, bound: BoundObject, hand_bodies: np.ndarray):
+        self.bound = bound
+        self.hand_bodies = np.asarray(hand_bodies)
+        self.spec = bound.spec
+        self.base_rgba: np.ndarray | None = None
+        self.reset()
+
+    def reset(self, model: mujoco.MjModel | None = None) -> None:
+        self.peak_force = 0.0  # N, largest hand contact force seen
+        self.set = 0.0  # m, permanent set
+        if model is not None:
+            self._apply(model)
+
+    @property
+    def deformed(self) -> bool:
+        return self.set > DEFORMED_SET
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
+        """Read this instant's largest hand contact force (N) on the object and grow the set."""
+        forces = contact_normal_forces(model, data, self.hand_bodies, self.bound.bodies)
+        force = float(forces.max()) if forces.size else 0.0
+        self.peak_force = max(self.peak_force, force)
+        if self.spec.yield_force is not None and force > self.spec.yield_force:
+            new_set = (force - self.spec.yield_force) * self.spec.plastic_per_newton
+            if new_set > self.set:
+                self.set = min(new_set, 0.9 * self.spec.travel if self.spec.soft else new_set)
+                self._apply(model)
+        return force
+
+    def _apply(self, model: mujoco.MjModel) -> None:
+        b = self.bound
+        if b.pad_qpos.size:
+            model.qpos_spring[b.pad_qpos] = -self.set
+        if self.base_rgba is None:
+            self.base_rgba = model.geom_rgba[b.geoms].copy()
+        travel = self.spec.travel if self.spec.soft else 0.005
+        w = min(1.0, self.set / (0.5 * travel)) if self.set > 0 else 0.0
+        model.geom_rgba[b.geoms] = (1 - w) * self.base_rgba + w * RED
+
+
+# --- a scene base for "a hand on a wrist over a table with objects" --------------
+class HandObjectScene:
+    """Mixin-style base for task scenes: one SimHand, a table, objects with deformation tracking.
+
+    Subclasses (which also derive from `scenes.base.Scene`) implement
+    `_add_objects(mjspec) -> list[PlacedObject]`, `_place(rng)` (object poses
+    for this seed, via `BoundObject.set_pose`), `_update()` (task bookkeeping
+    after each control period) and may override `_finished()`.
+
+    Privileged, sim-only (for the demonstrator and metrics, never for
+    evaluation operators): `contact_force(name)` N, the largest hand contact
+    force on an object during the last control period's final physics step.
+    Visible (`observation()`): joint positions, wrist pose, object poses,
+    permanent deformation (m), time.
+    """
+
+    hand_name = "leap"
+    wrist_start_pos = (0.0, -0.15, 0.3)
+    wrist_start_quat = (1.0, 0.0, 0.0, 0.0)
+
+    def _build(self, *, physics_hz: float = 600.0, noise: bool = True) -> None:
+        from hands.models import WRIST_BODY, WRIST_TARGET, build_hand_mjspec
+        from hands.sim import SimHand
+        from hands.spec import get_hand
+
+        self.spec = get_hand(self.hand_name)
+        mjspec = build_hand_mjspec(self.spec)
+        add_table(mjspec)
+        add_lights(mjspec)
+        self.physics_hz = physics_hz
+        placed = self._add_objects(mjspec)
+        for body in (WRIST_BODY, WRIST_TARGET):
+            mjspec.body(body).pos = list(self.wrist_start_pos)
+            mjspec.body(body).quat = list(self.wrist_start_quat)
+        self.hand = SimHand(self.spec, mjspec=mjspec, physics_hz=physics_hz, noise=noise)
+        self.model, self.data = self.hand.model, self.hand.data
+        self.objects = {p.name: BoundObject(self.model, p) for p in placed}
+        self.hand_bodies = hand_body_ids(self.model, self.spec)
+        self.table_geom = _id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "table")
+        self.deformation = {n: Deformation(b, self.hand_bodies) for n, b in self.objects.items()}
+        self._force = {n: 0.0 for n in self.objects}
+        self.seed = 0
+
+    # subclass hooks
+    def _add_objects(self, mjspec: mujoco.MjSpec) -> list[PlacedObject]:
+        raise NotImplementedError
+
+    def _place(self, rng: np.random.Generator) -> None:
+        raise NotImplementedError
+
+    def _update(self) -> None:
+        """Task bookkeeping after each control period (read sim state here)."""
+
+    def _finished(self) -> bool:
+        return False
+
+    # Scene API
+    def reset(self, seed: int) -> None:
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        self.hand.reset(seed=self.seed)
+        for d in self.deformation.values():
+            d.reset(self.model)
+        self._place(self.rng)
+        mujoco.mj_forward(self.model, self.data)
+        self._force = {n: 0.0 for n in self.objects}
+        self.steps = 0
+
+    def step(self, cmd) -> None:
+        self.hand.command(cmd.q_ref)
+        self.hand.set_wrist_target(cmd.wrist_pos, cmd.wrist_quat)
+        self.hand.step(1)
+        for name, d in self.deformation.items():
+            self._force[name] = d.update(self.model, self.data)
+        self.steps += 1
+        self._update()
+
+    @property
+    def time(self) -> float:
+        """s since reset."""
+        return self.steps * self.hand.dt
+
+    @property
+    def done(self) -> bool:
+        return self.time >= self.time_limit - 1e-9 or self._finished()
+
+    def contact_force(self, name: str) -> float:
+        """Privileged: N, largest hand contact force on object `name` at the end of the last tick."""
+        return self._force[name]
+
+    def in_hand(self, name: str, threshold: float = 0.02) -> bool:
+        """Sim state: does the hand touch object `name` with more than `threshold` N?"""
+        return self._force[name] > threshold
+
+    def on_table(self, name: str) -> bool:
+        """Sim state: does object `name` touch the table?"""
+        b = self.objects[name]
+        d = self.data
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom[i]
+            if (g1 == self.table_geom and g2 in b.geoms) or (g2 == self.table_geom and g1 in b.geoms):
+                return True
+        return False
+
+    def in_wrist_frame(self, name: str) -> np.ndarray:
+        """(3,) m, object position in the wrist frame (for slip checks)."""
+        pos, quat = self.hand.wrist_pose()
+        return quat_to_mat(quat).T @ (self.objects[name].pos(self.data) - pos)
+
+    def observation(self) -> dict:
+        state = self.hand.read()
+        pos, quat = self.hand.wrist_pose()
+        obs = {"time": self.time, "hand_q": state.q, "wrist_pos": pos, "wrist_quat": quat}
+        for name, b in self.objects.items():
+            obs[f"{name}_pos"] = b.pos(self.data)
+            obs[f"{name}_quat"] = b.quat(self.data)
+        obs["deformation"] = np.array([d.set for d in self.deformation.values()])
+        return obs
+
+    def _check_finite(self) -> None:
+        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
+            raise FloatingPointError(f"scene {self.name}: simulation diverged at t = {self.time:.3f} s")
