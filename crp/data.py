@@ -1,0 +1,461 @@
+"""Episodes -> the paper's training samples (appendix "Data Preprocessing").
+
+Per episode of T frames, n hand joints:
+- intent velocity v_t = q_cmd[t] - q_cmd[t-1], v_0 = 0 (the model never sees q_cmd itself);
+- observation frames from `observation_frame(layout, ...)`, the one function the
+  runtime policy also calls; layouts (feature order within a frame):
+    teleop             [v_intent (n), q (n), I (n)]
+    teleop_no_current  [v_intent (n), q (n)]
+    policy             [q (n), wrist_pos (3), wrist_rot6d (6), I (n), goal (9)]
+    policy_no_current  [q (n), wrist_pos (3), wrist_rot6d (6), goal (9)]
+  (policy q_robot = hand q + wrist pose; 6D rotation = first two columns of the rotation matrix);
+- action frames: teleop layouts q_cmd (n); policy layouts [q_cmd (n), wrist target pos (3), rot6d (6)];
+- observation windows o[t-H+1 .. t], padded at the start by repeating frame 0;
+- action chunks a[t .. t+K-1]. At the episode end the chunk is padded by
+  repeating the last action (as ACT does): the hand holds its final command, and
+  the final holding phase stays in the training set. One sample per frame t;
+- smoothed current label at t: median filter (5) then uniform filter (5) along
+  time per joint, nearest padding (scipy.ndimage);
+- small-motion filter (`motion_eps`, meant for policy datasets): keep sample t only if
+  max_k ||a[t+k] - a[t]||_2 > eps over its (un-normalized) action chunk;
+- min-max normalization to [-1, 1] per feature, statistics from the training
+  split's frames only; a dimension with range < 1e-6 gets unit range;
+- 80/20 split by episode (never mixing frames of one episode), seeded.
+
+Manifest hash: sha256 over the sorted (file name, size, sha256 of content) of
+every episode file used, so a checkpoint names exactly the data it saw
+(renaming a folder keeps the hash, editing a file changes it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import median_filter, uniform_filter1d
+from scipy.spatial.transform import Rotation
+
+from crp.episode import Episode, HandMismatchError, MissingKeyError, read_episode
+from hands.errors import CatStudioError
+from hands.spec import get_hand
+
+MEDIAN_K = 5
+UNIFORM_K = 5
+MIN_RANGE = 1e-6
+POSE_DIM = 9  # position (3) + 6D rotation (6)
+
+
+class DatasetError(CatStudioError):
+    """A dataset cannot be built (no files, bad layout, too few episodes for a split)."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Which signals an observation frame holds (see the module docstring for the order)."""
+
+    name: str
+    intent: bool  # operator intent velocity (teleop)
+    current: bool  # raw motor current
+    policy: bool  # wrist pose in q_robot, goal pose in obs, wrist target in the action
+
+    def obs_dim(self, n_joints: int) -> int:
+        n = n_joints
+        return (
+            (n if self.intent else 0) + n + (POSE_DIM if self.policy else 0) * 2 + (n if self.current else 0)
+        )
+
+    def act_dim(self, n_joints: int) -> int:
+        return n_joints + (POSE_DIM if self.policy else 0)
+
+
+LAYOUTS: dict[str, Layout] = {
+    "teleop": Layout("teleop", intent=True, current=True, policy=False),
+    "teleop_no_current": Layout("teleop_no_current", intent=True, current=False, policy=False),
+    "policy": Layout("policy", intent=False, current=True, policy=True),
+    "policy_no_current": Layout("policy_no_current", intent=False, current=False, policy=True),
+}
+
+
+def get_layout(layout: str | Layout) -> Layout:
+    if isinstance(layout, Layout):
+        return layout
+    try:
+        return LAYOUTS[layout]
+    except KeyError:
+        raise DatasetError(
+            f"unknown observation layout {layout!r}; available: {', '.join(LAYOUTS)}"
+        ) from None
+
+
+# --- per-frame features -----------------------------------------------------------------
+def quat_to_rot6d(quat_wxyz: np.ndarray) -> np.ndarray:
+    """(..., 4) wxyz quaternion -> (..., 6): the rotation matrix's first two columns, [c0, c1]."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    flat = q.reshape(-1, 4)
+    R = Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_matrix()  # scipy is xyzw; normalizes
+    return np.concatenate([R[:, :, 0], R[:, :, 1]], axis=-1).reshape(*q.shape[:-1], 6)
+
+
+def rot6d_to_quat(rot6d: np.ndarray) -> np.ndarray:
+    """(..., 6) -> (..., 4) wxyz, Gram-Schmidt on the two columns (inverse of `quat_to_rot6d`)."""
+    r = np.asarray(rot6d, dtype=np.float64).reshape(-1, 6)
+    a, b = r[:, :3], r[:, 3:]
+    c0 = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b - np.sum(c0 * b, axis=-1, keepdims=True) * c0
+    c1 = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    R = np.stack([c0, c1, np.cross(c0, c1)], axis=-1)
+    xyzw = Rotation.from_matrix(R).as_quat()
+    return xyzw[:, [3, 0, 1, 2]].reshape(*np.shape(rot6d)[:-1], 4)
+
+
+def _need(name: str, x, layout: Layout, width: int) -> np.ndarray:
+    if x is None:
+        raise DatasetError(f"layout {layout.name} needs {name!r} for an observation frame")
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.shape[-1:] != (width,):
+        raise DatasetError(f"layout {layout.name}: {name} has shape {arr.shape}, expected (..., {width})")
+    return arr
+
+
+def observation_frame(
+    layout: str | Layout,
+    *,
+    q: np.ndarray,
+    current: np.ndarray | None = None,
+    v_intent: np.ndarray | None = None,
+    wrist_pos: np.ndarray | None = None,
+    wrist_quat: np.ndarray | None = None,
+    goal: np.ndarray | None = None,
+) -> np.ndarray:
+    """Un-normalized observation features for one frame (n,) -> (D,), or a stack (..., n) -> (..., D).
+
+    q (rad), current (raw unit), v_intent (rad per tick), wrist_pos (m), wrist_quat (wxyz),
+    goal (9,). Inputs a layout does not use are ignored, so a caller may always pass everything.
+    """
+    lay = get_layout(layout)
+    q = np.asarray(q, dtype=np.float64)
+    n = q.shape[-1]
+    parts = []
+    if lay.intent:
+        parts.append(_need("v_intent", v_intent, lay, n))
+    parts.append(q)
+    if lay.policy:
+        parts.append(_need("wrist_pos", wrist_pos, lay, 3))
+        parts.append(quat_to_rot6d(_need("wrist_quat", wrist_quat, lay, 4)))
+    if lay.current:
+        parts.append(_need("current", current, lay, n))
+    if lay.policy:
+        parts.append(_need("goal", goal, lay, POSE_DIM))
+    return np.concatenate(parts, axis=-1)
+
+
+def action_frame(
+    layout: str | Layout, *, q_cmd: np.ndarray, wrist_target: np.ndarray | None = None
+) -> np.ndarray:
+    """Un-normalized action (CRP label) (..., n) -> (..., A); policy layouts add the wrist
+    target (..., 7) pos + wxyz as pos + 6D rotation."""
+    lay = get_layout(layout)
+    q_cmd = np.asarray(q_cmd, dtype=np.float64)
+    if not lay.policy:
+        return q_cmd
+    wt = _need("wrist_target", wrist_target, lay, 7)
+    return np.concatenate([q_cmd, wt[..., :3], quat_to_rot6d(wt[..., 3:])], axis=-1)
+
+
+def intent_velocity(q_cmd: np.ndarray) -> np.ndarray:
+    """(T, n) operator targets -> (T, n) per-tick change, v_0 = 0."""
+    q_cmd = np.asarray(q_cmd, dtype=np.float64)
+    v = np.zeros_like(q_cmd)
+    v[1:] = q_cmd[1:] - q_cmd[:-1]
+    return v
+
+
+def smooth_current(current: np.ndarray) -> np.ndarray:
+    """(T, n) raw current -> (T, n) label: median (k=5) then uniform (k=5) along time, nearest padding."""
+    med = median_filter(np.asarray(current, dtype=np.float64), size=(MEDIAN_K, 1), mode="nearest")
+    return uniform_filter1d(med, size=UNIFORM_K, axis=0, mode="nearest")
+
+
+def history_windows(frames: np.ndarray, H: int) -> np.ndarray:
+    """(T, D) -> (T, H, D): window t holds frames t-H+1 .. t, frame 0 repeated before the start."""
+    T = frames.shape[0]
+    idx = np.clip(np.arange(T)[:, None] + np.arange(-H + 1, 1)[None, :], 0, None)
+    return frames[idx]
+
+
+def action_chunks(actions: np.ndarray, K: int) -> np.ndarray:
+    """(T, A) -> (T, K, A): chunk t holds actions t .. t+K-1, the last action repeated past the end."""
+    T = actions.shape[0]
+    idx = np.clip(np.arange(T)[:, None] + np.arange(K)[None, :], None, T - 1)
+    return actions[idx]
+
+
+def motion_mask(chunks: np.ndarray, eps: float) -> np.ndarray:
+    """(N, K, A) -> (N,) bool: max_k ||a[k] - a[0]||_2 > eps (the paper's small-motion filter)."""
+    disp = np.linalg.norm(chunks - chunks[:, :1], axis=-1).max(axis=1)
+    return disp > eps
+
+
+# --- normalization ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class MinMax:
+    """Per-dimension min-max map to [-1, 1]; `lo`, `hi` are (D,)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray) -> MinMax:
+        flat = np.asarray(x, dtype=np.float64).reshape(-1, np.shape(x)[-1])
+        if flat.shape[0] == 0:
+            raise DatasetError("cannot fit normalization statistics on zero samples")
+        return cls(lo=flat.min(axis=0), hi=flat.max(axis=0))
+
+    @property
+    def scale(self) -> np.ndarray:
+        """hi - lo, with unit range where the range is below 1e-6 (constant dimensions)."""
+        rng = self.hi - self.lo
+        return np.where(rng < MIN_RANGE, 1.0, rng)
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return 2.0 * (np.asarray(x) - self.lo) / self.scale - 1.0
+
+    def denormalize(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x) + 1.0) / 2.0 * self.scale + self.lo
+
+    def to_dict(self) -> dict:
+        return {"lo": self.lo.tolist(), "hi": self.hi.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MinMax:
+        try:
+            lo, hi = np.asarray(d["lo"], dtype=np.float64), np.asarray(d["hi"], dtype=np.float64)
+        except KeyError as exc:
+            raise DatasetError(f"normalization statistics lack key {exc.args[0]!r}") from None
+        if lo.shape != hi.shape or lo.ndim != 1:
+            raise DatasetError(
+                f"normalization statistics: lo {lo.shape} and hi {hi.shape} must be equal (D,)"
+            )
+        return cls(lo=lo, hi=hi)
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Statistics of the training split: observation features, actions, smoothed current labels."""
+
+    obs: MinMax
+    action: MinMax
+    current: MinMax
+
+    def to_dict(self) -> dict:
+        return {"obs": self.obs.to_dict(), "action": self.action.to_dict(), "current": self.current.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalization:
+        missing = [k for k in ("obs", "action", "current") if k not in d]
+        if missing:
+            raise DatasetError(f"normalization statistics lack keys {missing}")
+        return cls(**{k: MinMax.from_dict(d[k]) for k in ("obs", "action", "current")})
+
+
+# --- dataset ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Samples:
+    """Normalized training samples (float32).
+
+    obs (N, H, D), action (N, K, A), current (N, n) smoothed label at the window's last frame,
+    episode (N,) index into `Dataset.episodes`.
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    current: np.ndarray
+    episode: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+
+@dataclass(frozen=True)
+class Dataset:
+    layout: str
+    hand: str
+    joint_names: tuple[str, ...]
+    current_unit: str
+    H: int
+    K: int
+    obs_dim: int
+    act_dim: int
+    train: Samples
+    eval: Samples
+    normalization: Normalization
+    manifest_hash: str
+    episodes: tuple[str, ...]  # every file used, sorted; Samples.episode indexes this
+    train_episodes: tuple[str, ...]
+    eval_episodes: tuple[str, ...]
+
+
+def find_episodes(paths: str | Path | Sequence[str | Path]) -> list[Path]:
+    """Episode files under the given folders/files (`*.h5`, not recursive), sorted, no duplicates."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    files: set[Path] = set()
+    for p in map(Path, paths):
+        if p.is_dir():
+            files.update(x.resolve() for x in p.glob("*.h5") if x.is_file())
+        elif p.is_file():
+            files.add(p.resolve())
+        else:
+            raise DatasetError(f"{p}: no such episode file or folder")
+    if not files:
+        raise DatasetError(f"no episode files (*.h5) in {', '.join(map(str, paths))}")
+    return sorted(files)
+
+
+def manifest_hash(files: Sequence[Path]) -> str:
+    """sha256 over sorted (file name, size, content sha256); see the module docstring."""
+    h = hashlib.sha256()
+    for f in sorted(files, key=lambda p: (p.name, str(p))):
+        content = hashlib.sha256(Path(f).read_bytes()).hexdigest()
+        h.update(f"{f.name}\0{f.stat().st_size}\0{content}\n".encode())
+    return h.hexdigest()
+
+
+def split_episodes(n: int, eval_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded split of episode indices 0..n-1 -> (train, eval), both sorted and disjoint.
+
+    The eval share is round(eval_fraction * n), at least 1 and at most n - 1 when 0 < eval_fraction.
+    """
+    if not 0.0 <= eval_fraction < 1.0:
+        raise DatasetError(f"eval_fraction must be in [0, 1), got {eval_fraction}")
+    n_eval = 0
+    if eval_fraction > 0:
+        if n < 2:
+            raise DatasetError(f"an eval split needs at least 2 episodes, found {n}")
+        n_eval = min(max(1, int(round(eval_fraction * n))), n - 1)
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_eval:]), np.sort(perm[:n_eval])
+
+
+def episode_arrays(ep: Episode, layout: str | Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One episode -> per-frame (obs (T, D), action (T, A), smoothed current (T, n)), un-normalized."""
+    lay = get_layout(layout)
+    if lay.policy and ep.goal is None:
+        raise MissingKeyError(f"{ep.path}: layout {lay.name} needs dataset 'observations/goal'")
+    obs = observation_frame(
+        lay,
+        q=ep.qpos,
+        current=ep.current,
+        v_intent=intent_velocity(ep.action),
+        wrist_pos=ep.wrist_pos,
+        wrist_quat=ep.wrist_quat,
+        goal=ep.goal,
+    )
+    act = action_frame(lay, q_cmd=ep.action, wrist_target=ep.wrist_target)
+    return obs, act, smooth_current(ep.current)
+
+
+def _samples(parts: list, H: int, K: int, norm: Normalization, motion_eps: float | None, D, A, n) -> Samples:
+    obs_l, act_l, cur_l, ep_l = [], [], [], []
+    for idx, obs, act, cur in parts:
+        chunks = action_chunks(act, K)
+        keep = motion_mask(chunks, motion_eps) if motion_eps is not None else slice(None)
+        obs_l.append(norm.obs.normalize(history_windows(obs, H)[keep]).astype(np.float32))
+        act_l.append(norm.action.normalize(chunks[keep]).astype(np.float32))
+        cur_l.append(norm.current.normalize(cur[keep]).astype(np.float32))
+        ep_l.append(np.full(cur_l[-1].shape[0], idx, dtype=np.int64))
+    if not parts:
+        return Samples(
+            np.zeros((0, H, D), np.float32), np.zeros((0, K, A), np.float32), np.zeros((0, n), np.float32),
+            np.zeros(0, np.int64),
+        )  # fmt: skip
+    return Samples(np.concatenate(obs_l), np.concatenate(act_l), np.concatenate(cur_l), np.concatenate(ep_l))
+
+
+def build_dataset(
+    paths: str | Path | Sequence[str | Path],
+    layout: str,
+    H: int = 10,
+    K: int = 10,
+    eval_fraction: float = 0.2,
+    seed: int = 0,
+    motion_eps: float | None = None,
+    *,
+    hand: str | None = None,
+) -> Dataset:
+    """Read episode folders/files into normalized train/eval samples (see the module docstring).
+
+    hand: require this hand; by default the first file's hand, and every other file must match.
+    motion_eps: small-motion filter threshold on the action chunk (None: keep every chunk).
+    Raises DatasetError, or the crp.episode errors naming the file and key.
+    """
+    lay = get_layout(layout)
+    if H < 1 or K < 1:
+        raise DatasetError(f"H and K must be >= 1, got H={H}, K={K}")
+    files = find_episodes(paths)
+    episodes = [read_episode(f, hand=hand) for f in files]
+    first = episodes[0].meta
+    for ep in episodes[1:]:
+        if ep.meta.hand != first.hand:
+            raise HandMismatchError(
+                f"{ep.path}: attribute 'hand' is {ep.meta.hand!r}, but {episodes[0].path.name} is {first.hand!r}"
+            )
+    n = len(first.joint_names)
+    D, A = lay.obs_dim(n), lay.act_dim(n)
+    per_ep = [episode_arrays(ep, lay) for ep in episodes]
+    train_idx, eval_idx = split_episodes(len(files), eval_fraction, seed)
+    norm = Normalization(
+        obs=MinMax.fit(np.concatenate([per_ep[i][0] for i in train_idx])),
+        action=MinMax.fit(np.concatenate([per_ep[i][1] for i in train_idx])),
+        current=MinMax.fit(np.concatenate([per_ep[i][2] for i in train_idx])),
+    )
+    train = _samples([(i, *per_ep[i]) for i in train_idx], H, K, norm, motion_eps, D, A, n)
+    evals = _samples([(i, *per_ep[i]) for i in eval_idx], H, K, norm, motion_eps, D, A, n)
+    if len(train) == 0:
+        raise DatasetError(f"no training samples left (motion_eps={motion_eps} removed every chunk?)")
+    names = tuple(str(f) for f in files)
+    return Dataset(
+        layout=lay.name,
+        hand=get_hand(first.hand).name,
+        joint_names=first.joint_names,
+        current_unit=first.current_unit,
+        H=H,
+        K=K,
+        obs_dim=D,
+        act_dim=A,
+        train=train,
+        eval=evals,
+        normalization=norm,
+        manifest_hash=manifest_hash(files),
+        episodes=names,
+        train_episodes=tuple(names[i] for i in train_idx),
+        eval_episodes=tuple(names[i] for i in eval_idx),
+    )
+
+
+__all__ = [
+    "LAYOUTS",
+    "Dataset",
+    "DatasetError",
+    "Layout",
+    "MinMax",
+    "Normalization",
+    "Samples",
+    "action_chunks",
+    "action_frame",
+    "build_dataset",
+    "find_episodes",
+    "get_layout",
+    "history_windows",
+    "intent_velocity",
+    "manifest_hash",
+    "motion_mask",
+    "observation_frame",
+    "quat_to_rot6d",
+    "rot6d_to_quat",
+    "smooth_current",
+    "split_episodes",
+]

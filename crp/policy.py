@@ -1,0 +1,213 @@
+"""Runtime CRP policy: checkpoint + history + execution aggregation (paper appendix "Action Chunking").
+
+Per tick `policy(state, q_cmd=..., goal=..., wrist=...)`:
+1. build the frame with `crp.data.observation_frame` (the function training used), computing the
+   intent velocity v = q_cmd - previous q_cmd itself (v = 0 on the first tick after `reset`);
+2. normalize with the checkpoint's statistics and push it into the H-frame window (after a
+   reset the first frame fills the whole window, as training pads episode starts);
+3. predict a K-frame chunk (batch 1, latent zero) and aggregate, for the current tick, the
+   M most recent predictions: q_exec = sum_m alpha^m q^(t-m)_t / sum_m alpha^m, m = 0 the
+   newest, where q^(t-m)_t is entry m of the chunk predicted m ticks ago;
+4. denormalize and clamp the hand joints to the spec's limits.
+
+Teleop layouts need `q_cmd`; policy layouts need `goal` (9,) and `wrist` = (pos (3,), quat wxyz (4,)),
+the measured wrist pose. Policy layouts also predict a wrist target: after each call it is in
+`policy.wrist_target` as (pos (3,) m, quat wxyz (4,)); it is None for teleop layouts.
+
+Default alpha = 0.5: with M = 3 the newest prediction weighs 4/7, the oldest 1/7. The paper does
+not give alpha; a short, newest-heavy average damps tick-to-tick jitter (the reason for
+aggregation) while keeping most of the response to a sudden current change within one tick.
+
+The network runs as a traced, frozen TorchScript graph: at batch 1 on a CPU the eager module
+spends more time in Python dispatch than in arithmetic (about 2x slower). `jit=False` runs eager.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections import deque
+
+import numpy as np
+import torch
+
+from crp.checkpoint import Checkpoint, check_checkpoint, load_checkpoint
+from crp.data import Normalization, get_layout, observation_frame, rot6d_to_quat
+from crp.errors import PolicyError
+from crp.model import CRPModel
+from hands.base import HandState
+from hands.spec import HandSpec, get_hand
+
+DEFAULT_M = 3
+DEFAULT_ALPHA = 0.5
+
+
+class ChunkAggregator:
+    """Exponential execution average over the M most recent chunk predictions.
+
+    push(chunk (K, A)) -> (A,): the aggregated action for the tick the chunk was predicted at.
+    Right after `reset` fewer than M predictions exist; the average then runs over those.
+    """
+
+    def __init__(self, K: int, M: int = DEFAULT_M, alpha: float = DEFAULT_ALPHA) -> None:
+        if not 1 <= M <= K:
+            raise PolicyError(f"aggregation window M must be in 1..K={K}, got {M}")
+        if not (alpha > 0 and np.isfinite(alpha)):
+            raise PolicyError(f"aggregation weight alpha must be a positive number, got {alpha}")
+        self.K, self.M, self.alpha = K, M, float(alpha)
+        self.weights = self.alpha ** np.arange(M)  # m = 0 the newest
+        self._chunks: deque[np.ndarray] = deque(maxlen=M)
+
+    def reset(self) -> None:
+        self._chunks.clear()
+
+    def push(self, chunk: np.ndarray) -> np.ndarray:
+        if chunk.shape[0] != self.K:
+            raise PolicyError(f"chunk has {chunk.shape[0]} frames, expected K={self.K}")
+        self._chunks.appendleft(chunk)
+        # chunk m was predicted m ticks ago, so its entry m is for now.
+        cands = np.stack([c[m] for m, c in enumerate(self._chunks)])
+        w = self.weights[: len(cands)]
+        return (w[:, None] * cands).sum(axis=0) / w.sum()
+
+
+class _ChunkOnly(torch.nn.Module):
+    """obs (1, H, D) -> chunk (1, K, A) with latent zero: the traceable deployment path."""
+
+    def __init__(self, model: CRPModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.model(obs).chunk
+
+
+def _compile(model: CRPModel, jit: bool):
+    net = _ChunkOnly(model).eval()
+    if not jit:
+        return net
+    example = torch.zeros(1, model.cfg.H, model.cfg.obs_dim)
+    with warnings.catch_warnings(), torch.no_grad():
+        # torch.jit is deprecated in favour of torch.compile, which here compiles for ~20 s and
+        # runs slower at batch 1; the traced graph is what meets the latency budget.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.freeze(torch.jit.trace(net, example, check_trace=False))
+
+
+def _vector(x, n: int, what: str) -> np.ndarray:
+    if x is None:
+        raise PolicyError(f"policy input {what} is missing")
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.shape != (n,):
+        raise PolicyError(f"policy input {what} has shape {arr.shape}, expected ({n},)")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        raise PolicyError(f"policy input {what} is non-finite at indices {np.flatnonzero(bad).tolist()}")
+    return arr
+
+
+class CRPPolicy:
+    """A trained CRP model ready for the control loop. Build with `CRPPolicy.load(path)`.
+
+    Attributes: `layout` (observation layout name), `hand_name`, `spec`, `checkpoint`,
+    `M`, `alpha`, `wrist_target` (policy layouts, see the module docstring).
+    """
+
+    def __init__(
+        self,
+        checkpoint: Checkpoint,
+        spec: HandSpec,
+        M: int = DEFAULT_M,
+        alpha: float = DEFAULT_ALPHA,
+        jit: bool = True,
+    ) -> None:
+        check_checkpoint(checkpoint, expect_hand=spec)
+        self.checkpoint = checkpoint
+        self.spec = spec
+        self.layout = checkpoint.layout
+        self.hand_name = checkpoint.hand
+        self._lay = get_layout(checkpoint.layout)
+        self.norm = Normalization.from_dict(checkpoint.normalization)
+        mc = checkpoint.model_config
+        n = spec.n_joints
+        want = {"obs": self._lay.obs_dim(n), "action": self._lay.act_dim(n)}
+        found = {"obs": mc.obs_dim, "action": mc.act_dim}
+        stats = {"obs": self.norm.obs.lo.shape[0], "action": self.norm.action.lo.shape[0]}
+        for key in want:
+            if not want[key] == found[key] == stats[key]:
+                raise PolicyError(
+                    f"checkpoint {checkpoint.path}: layout {self.layout} for {n} joints needs {key} dim "
+                    f"{want[key]}; model has {found[key]}, normalization has {stats[key]}"
+                )
+        self.n = n
+        self.M, self.alpha = M, alpha
+        self._agg = ChunkAggregator(mc.K, M, alpha)
+        self._net = _compile(checkpoint.build_model(), jit)
+        self._window = np.zeros((mc.H, mc.obs_dim), dtype=np.float32)
+        self._obs = torch.from_numpy(self._window).unsqueeze(0)  # shares memory with the window
+        self._lower, self._upper = spec.lower_array, spec.upper_array
+        self.reset()
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        hand_spec: HandSpec | None = None,
+        M: int = DEFAULT_M,
+        alpha: float = DEFAULT_ALPHA,
+        expect_layout: str | None = None,
+        jit: bool = True,
+    ) -> CRPPolicy:
+        """Load a checkpoint. With `hand_spec` (or else the registry spec of the checkpoint's hand),
+        a checkpoint for another hand or joint order raises CheckpointMismatchError."""
+        ckpt = load_checkpoint(path, expect_hand=hand_spec, expect_layout=expect_layout)
+        spec = hand_spec if hand_spec is not None else get_hand(ckpt.hand)
+        return cls(ckpt, spec, M=M, alpha=alpha, jit=jit)
+
+    def reset(self) -> None:
+        """Forget the history, the previous operator command and the pending predictions."""
+        self._fresh = True
+        self._prev_cmd: np.ndarray | None = None
+        self._agg.reset()
+        self.wrist_target: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _frame(self, state: HandState, q_cmd, goal, wrist) -> np.ndarray:
+        n, lay = self.n, self._lay
+        kw = {"q": _vector(state.q, n, "state.q")}
+        if lay.current:
+            kw["current"] = _vector(state.current, n, "state.current")
+        if lay.intent:
+            cmd = _vector(q_cmd, n, "q_cmd")
+            kw["v_intent"] = np.zeros(n) if self._prev_cmd is None else cmd - self._prev_cmd
+            self._prev_cmd = cmd
+        if lay.policy:
+            if wrist is None or len(wrist) != 2:
+                raise PolicyError(f"layout {self.layout} needs wrist=(pos (3,), quat wxyz (4,))")
+            kw["wrist_pos"] = _vector(wrist[0], 3, "wrist pos")
+            kw["wrist_quat"] = _vector(wrist[1], 4, "wrist quat")
+            kw["goal"] = _vector(goal, 9, "goal")
+        return self.norm.obs.normalize(observation_frame(lay, **kw))
+
+    def __call__(
+        self,
+        state: HandState,
+        q_cmd: np.ndarray | None = None,
+        goal: np.ndarray | None = None,
+        wrist: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """One control tick -> CRP (n,) rad, clamped to the joint limits. Raises PolicyError."""
+        frame = self._frame(state, q_cmd, goal, wrist)
+        if self._fresh:
+            self._window[:] = frame  # first-frame padding, as in training
+            self._fresh = False
+        else:
+            self._window[:-1] = self._window[1:]
+            self._window[-1] = frame
+        with torch.inference_mode():
+            chunk = self._net(self._obs)[0].numpy().astype(np.float64)
+        if not np.all(np.isfinite(chunk)):
+            raise PolicyError(f"checkpoint {self.checkpoint.path} predicted a non-finite CRP chunk")
+        action = self.norm.action.denormalize(self._agg.push(chunk))
+        if self._lay.policy:
+            self.wrist_target = (action[self.n : self.n + 3].copy(), rot6d_to_quat(action[self.n + 3 :]))
+        return np.clip(action[: self.n], self._lower, self._upper)

@@ -1,0 +1,519 @@
+"""`cat-studio train`: fit a CRP model on recorded episodes (paper appendix "Training Objective and Schedule").
+
+Loss per batch (normalized units):
+    L = L_ref + lambda_KL(e) * KL + lambda_cur * L_cur
+    L_ref  MSE between the predicted and demonstrated CRP chunk (B, K, A)
+    KL     ACT-style posterior vs N(0, I), summed over latent dims, mean over the batch
+    L_cur  MSE of the auxiliary smoothed-current head (only layouts that observe current)
+    lambda_KL(e) = kl_weight * min(1, (e + 1) / kl_anneal_epochs)
+
+Held-out evaluation runs every epoch as deployed: latent zero, no dropout;
+`eval_ref` is the held-out chunk MSE and picks `best.pt`.
+
+Files in `--out`:
+    metrics.jsonl      one JSON object per epoch (losses, lambda_KL, lr, time, samples/s)
+    epoch_XXXX.pt      a checkpoint every `checkpoint_every` epochs (the newest `keep_checkpoints`)
+    best.pt            lowest eval_ref so far; the one to ship
+    train_state.pt     model + optimizer + RNG + history for `--resume` (not a shipped checkpoint)
+
+Presets (`--preset`):
+    paper  300 epochs, lr 1e-4, batch 32, KL annealed over 100 epochs (the paper's table)
+    quick  30 epochs, lr 3e-4, batch 64, KL annealed over 10 epochs: sized so ~100 episodes of
+           ~300 frames train in under 15 min on two CPU cores. The larger batch halves the
+           per-sample overhead of small CPU matmuls; the higher lr makes up for fewer steps.
+Explicit `--epochs/--lr/--batch-size/--kl-anneal-epochs` override the preset.
+
+Scale-out: `torchrun --nproc_per_node N -m crp.train --data ...` runs DistributedDataParallel
+(gloo on CPU, NCCL on CUDA). `batch_size` is the global batch: each rank takes
+batch_size / N samples of the same DistributedSampler permutation, so the
+loss curve matches a single-process run. Rank 0 writes every file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch.utils.data import DistributedSampler
+
+from crp.checkpoint import save_checkpoint, to_plain
+from crp.errors import TrainError
+from crp.model import CRPModel, ModelConfig, kl_divergence
+
+TRAIN_STATE = "train_state.pt"
+METRICS = "metrics.jsonl"
+BEST = "best.pt"
+
+
+@dataclass(frozen=True)
+class Preset:
+    epochs: int
+    lr: float
+    batch_size: int
+    kl_anneal_epochs: int
+
+
+PRESETS: dict[str, Preset] = {
+    "paper": Preset(epochs=300, lr=1e-4, batch_size=32, kl_anneal_epochs=100),
+    "quick": Preset(epochs=30, lr=3e-4, batch_size=64, kl_anneal_epochs=10),
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """Train a CRP predictor on folders of episodes."""
+
+    data: tuple[Path, ...] = ()
+    """episode folders (or files) to train on"""
+    layout: str = "teleop"
+    """observation layout (crp.data.LAYOUTS): teleop, teleop_no_current, policy, policy_no_current"""
+    out: Path = Path("runs/crp")
+    """run folder for checkpoints and metrics.jsonl"""
+    preset: Literal["paper", "quick"] = "quick"
+    epochs: int | None = None
+    lr: float | None = None
+    batch_size: int | None = None
+    """global batch size (split across torchrun ranks)"""
+    kl_weight: float = 1e-5
+    """lambda_KL max (0 disables the KL term)"""
+    kl_anneal_epochs: int | None = None
+    current_weight: float = 0.1
+    """lambda_cur of the auxiliary current loss (layouts that observe current)"""
+    weight_decay: float = 1e-2
+    horizon: int = 10
+    """H, observation frames"""
+    chunk: int = 10
+    """K, action frames"""
+    eval_fraction: float = 0.2
+    motion_eps: float | None = None
+    """small-motion filter threshold (rad) for policy datasets; None keeps every chunk"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    seed: int = 0
+    resume: bool = False
+    """continue the run in --out from its train_state.pt"""
+    checkpoint_every: int = 2
+    keep_checkpoints: int = 3
+    """periodic checkpoints kept on disk (0 keeps all)"""
+    threads: int | None = None
+    """torch CPU threads per process (None: torch's default)"""
+    progress: bool = True
+    # model size (defaults: the paper's table)
+    feature_dim: int = 64
+    d_model: int = 128
+    n_layers: int = 4
+    n_heads: int = 4
+    ff_dim: int = 512
+    dropout: float = 0.1
+    latent_dim: int = 32
+    conv_channels: int = 64
+
+    def hyper(self) -> Preset:
+        """The preset with explicit overrides applied."""
+        p = PRESETS[self.preset]
+        return Preset(
+            epochs=self.epochs if self.epochs is not None else p.epochs,
+            lr=self.lr if self.lr is not None else p.lr,
+            batch_size=self.batch_size if self.batch_size is not None else p.batch_size,
+            kl_anneal_epochs=self.kl_anneal_epochs
+            if self.kl_anneal_epochs is not None
+            else p.kl_anneal_epochs,
+        )
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    best_path: Path
+    history: list[dict]
+    initial_eval: dict = field(default_factory=dict)  # eval figures before the first step
+    out: Path | None = None
+
+
+def kl_weight_at(epoch: int, max_weight: float, anneal_epochs: int) -> float:
+    """lambda_KL(e) = max_weight * min(1, (e + 1) / anneal_epochs), e 0-based (paper eq. app_kl_anneal)."""
+    if anneal_epochs < 1:
+        raise TrainError(f"kl_anneal_epochs must be >= 1, got {anneal_epochs}")
+    if max_weight < 0:
+        raise TrainError(f"kl_weight must be >= 0, got {max_weight}")
+    return max_weight * min(1.0, (epoch + 1) / anneal_epochs)
+
+
+def layout_observes_current(layout: str) -> bool:
+    """Whether observation layout `layout` feeds current to the model (so the current head is trained)."""
+    from crp.data import LAYOUTS
+
+    if layout not in LAYOUTS:
+        raise TrainError(f"unknown observation layout {layout!r}; available: {', '.join(LAYOUTS)}")
+    return bool(LAYOUTS[layout].current)
+
+
+# --- distributed set-up ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Dist:
+    rank: int
+    world: int
+    device: torch.device
+    owns_group: bool  # we called init_process_group, so we tear it down
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _pick_device(pref: str, local_rank: int) -> torch.device:
+    if pref == "cuda" and not torch.cuda.is_available():
+        raise TrainError("--device cuda was asked for, but torch sees no CUDA device")
+    if pref == "cuda" or (pref == "auto" and torch.cuda.is_available()):
+        return torch.device("cuda", local_rank % torch.cuda.device_count())
+    return torch.device("cpu")
+
+
+def _init_distributed(cfg: Config) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = _pick_device(cfg.device, local_rank)
+    if world <= 1:
+        return _Dist(0, 1, device, owns_group=False)
+    owns = not dist.is_initialized()
+    if owns:
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    return _Dist(dist.get_rank(), dist.get_world_size(), device, owns_group=owns)
+
+
+def _all_sum(values: list[float], d: _Dist) -> list[float]:
+    if d.world == 1:
+        return values
+    t = torch.tensor(values, dtype=torch.float64, device=d.device)
+    dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return t.tolist()
+
+
+# --- data ----------------------------------------------------------------------------------------
+
+
+def _load_dataset(cfg: Config):
+    from crp.data import build_dataset
+
+    if not cfg.data:
+        raise TrainError("no training data: pass --data DIR [DIR ...]")
+    return build_dataset(
+        list(cfg.data),
+        cfg.layout,
+        H=cfg.horizon,
+        K=cfg.chunk,
+        eval_fraction=cfg.eval_fraction,
+        seed=cfg.seed,
+        motion_eps=cfg.motion_eps,
+    )
+
+
+def _check_dataset(cfg: Config, ds) -> None:
+    if ds.layout != cfg.layout or ds.H != cfg.horizon or ds.K != cfg.chunk:
+        raise TrainError(
+            f"dataset (layout {ds.layout!r}, H {ds.H}, K {ds.K}) does not match the training config "
+            f"(layout {cfg.layout!r}, H {cfg.horizon}, K {cfg.chunk})"
+        )
+    for split in ("train", "eval"):
+        s = getattr(ds, split)
+        n = len(s.obs)
+        if n == 0:
+            raise TrainError(f"the {split} split is empty: need more episodes or another eval_fraction")
+        want = {"obs": (n, ds.H, ds.obs_dim), "action": (n, ds.K, ds.act_dim)}
+        for key, shape in want.items():
+            if tuple(getattr(s, key).shape) != shape:
+                raise TrainError(
+                    f"dataset {split}.{key} has shape {tuple(getattr(s, key).shape)}, expected {shape}"
+                )
+        if s.current.ndim != 2 or len(s.current) != n:
+            raise TrainError(f"dataset {split}.current has shape {s.current.shape}, expected ({n}, n_joints)")
+        for key in ("obs", "action", "current"):
+            if not np.all(np.isfinite(getattr(s, key))):
+                raise TrainError(f"dataset {split}.{key} holds non-finite values")
+
+
+def _tensors(samples, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return tuple(
+        torch.as_tensor(np.asarray(getattr(samples, k)), dtype=torch.float32).to(device)
+        for k in ("obs", "action", "current")
+    )
+
+
+# --- one epoch -----------------------------------------------------------------------------------
+
+
+def _batch_losses(model, obs, action, current, use_current: bool):
+    out = model(obs, action)
+    ref = F.mse_loss(out.chunk, action)
+    kl = kl_divergence(out.mu, out.logvar)
+    cur = F.mse_loss(out.current_pred, current) if use_current else torch.zeros((), device=obs.device)
+    return ref, kl, cur
+
+
+def _evaluate(model: CRPModel, data, d: _Dist, use_current: bool, batch: int = 1024) -> dict:
+    """Held-out figures as deployed (latent 0, eval mode), each rank a shard, summed across ranks."""
+    obs, action, current = data
+    n = len(obs)
+    shard = range(d.rank, n, d.world)
+    sums = [0.0, 0.0, 0.0]  # sum of per-sample ref MSE, per-sample cur MSE, count
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        idx_all = torch.tensor(list(shard), dtype=torch.long, device=obs.device)
+        for start in range(0, len(idx_all), batch):
+            idx = idx_all[start : start + batch]
+            out = model(obs[idx])
+            sums[0] += (out.chunk - action[idx]).pow(2).mean(dim=(1, 2)).sum().item()
+            if use_current:
+                sums[1] += (out.current_pred - current[idx]).pow(2).mean(dim=1).sum().item()
+            sums[2] += len(idx)
+    model.train(was_training)
+    ref, cur, count = _all_sum(sums, d)
+    return {"eval_ref": ref / count, "eval_cur": cur / count if use_current else None}
+
+
+def _train_epoch(model, ddp_model, opt, data, sampler, per_rank_batch, lam_kl, cfg, use_current, d, bar):
+    obs, action, current = data
+    idx_all = torch.tensor(list(iter(sampler)), dtype=torch.long, device=obs.device)
+    ddp_model.train()
+    sums = [0.0, 0.0, 0.0, 0.0, 0.0]  # loss, ref, kl, cur (batch-size weighted), count
+    for step, start in enumerate(range(0, len(idx_all), per_rank_batch)):
+        idx = idx_all[start : start + per_rank_batch]
+        ref, kl, cur = _batch_losses(ddp_model, obs[idx], action[idx], current[idx], use_current)
+        loss = ref + lam_kl * kl + cfg.current_weight * cur
+        if not torch.isfinite(loss):
+            raise TrainError(f"loss became non-finite at step {step}: ref {ref.item()}, kl {kl.item()}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        b = len(idx)
+        for i, v in enumerate((loss, ref, kl, cur)):
+            sums[i] += v.item() * b
+        sums[4] += b
+        if bar is not None:
+            bar.update(b * d.world)
+            if step % 10 == 0:
+                bar.set_postfix(loss=f"{sums[0] / sums[4]:.4f}", ref=f"{sums[1] / sums[4]:.4f}")
+    loss, ref, kl, cur, count = _all_sum(sums, d)
+    return {
+        "train_loss": loss / count,
+        "train_ref": ref / count,
+        "train_kl": kl / count,
+        "train_cur": cur / count if use_current else None,
+    }
+
+
+# --- checkpoints and resume ---------------------------------------------------------------------
+
+
+def _ckpt_meta(ds) -> dict:
+    return {
+        "normalization": ds.normalization.to_dict(),
+        "layout": ds.layout,
+        "hand": ds.hand,
+        "joint_names": tuple(ds.joint_names),
+        "manifest_hash": str(ds.manifest_hash),
+    }
+
+
+def _save_train_state(path: Path, model, opt, epoch: int, history: list[dict], best: dict) -> None:
+    blob = {
+        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "model_config": model.cfg.to_dict(),
+        "optimizer": opt.state_dict(),
+        "epoch": epoch,  # last completed epoch (0-based)
+        "history": to_plain(history),
+        "best": to_plain(best),
+        "torch_rng": torch.get_rng_state(),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+
+
+def _load_train_state(out: Path, model: CRPModel, opt) -> tuple[int, list[dict], dict]:
+    path = out / TRAIN_STATE
+    if not path.is_file():
+        raise TrainError(f"--resume: {path} does not exist (no run to continue in {out})")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if blob["model_config"] != model.cfg.to_dict():
+        raise TrainError(
+            f"--resume: {path} was trained with model config {blob['model_config']}, "
+            f"this run builds {model.cfg.to_dict()}"
+        )
+    model.load_state_dict(blob["model"])
+    opt.load_state_dict(blob["optimizer"])
+    torch.set_rng_state(blob["torch_rng"])
+    return int(blob["epoch"]) + 1, list(blob["history"]), dict(blob["best"])
+
+
+def _write_metrics(out: Path, history: list[dict]) -> None:
+    tmp = out / (METRICS + ".tmp")
+    tmp.write_text("".join(json.dumps(row) + "\n" for row in history))
+    os.replace(tmp, out / METRICS)
+
+
+def _prune(out: Path, keep: int) -> None:
+    if keep <= 0:
+        return
+    for old in sorted(out.glob("epoch_*.pt"))[:-keep]:
+        old.unlink()
+
+
+# --- entry points ------------------------------------------------------------------------------
+
+
+def train(cfg: Config, dataset=None) -> TrainResult:
+    """Train on `dataset` (a `crp.data.Dataset`) or, when None, on `build_dataset(cfg.data, ...)`.
+
+    Returns the path of best.pt and the per-epoch history (what metrics.jsonl holds).
+    Works alone or as one torchrun rank (WORLD_SIZE set in the environment).
+    """
+    hp = cfg.hyper()
+    if hp.epochs < 1 or hp.batch_size < 1 or hp.lr <= 0:
+        raise TrainError(f"bad hyperparameters: {hp}")
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    d = _init_distributed(cfg)
+    try:
+        return _train(cfg, hp, dataset, d)
+    finally:
+        if d.owns_group:
+            dist.destroy_process_group()
+
+
+def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
+    if hp.batch_size % d.world:
+        raise TrainError(f"batch_size {hp.batch_size} is not divisible by the {d.world} torchrun ranks")
+    out = Path(cfg.out)
+    if d.main and not cfg.resume and (out / METRICS).exists():
+        raise TrainError(f"{out} already holds a run ({METRICS}); pass --resume or choose another --out")
+    if ds is None:
+        ds = _load_dataset(cfg)
+    _check_dataset(cfg, ds)
+    use_current = layout_observes_current(ds.layout)
+    model_cfg = ModelConfig(
+        obs_dim=ds.obs_dim,
+        act_dim=ds.act_dim,
+        n_current=int(ds.train.current.shape[1]),
+        H=ds.H,
+        K=ds.K,
+        feature_dim=cfg.feature_dim,
+        conv_channels=cfg.conv_channels,
+        d_model=cfg.d_model,
+        n_layers=cfg.n_layers,
+        n_heads=cfg.n_heads,
+        ff_dim=cfg.ff_dim,
+        dropout=cfg.dropout,
+        latent_dim=cfg.latent_dim,
+        use_current_head=use_current,
+    )
+    torch.manual_seed(cfg.seed)
+    model = CRPModel(model_cfg).to(d.device)
+    opt = torch.optim.AdamW(model.parameters(), lr=hp.lr, weight_decay=cfg.weight_decay)
+    start, history, best = 0, [], {"eval_ref": math.inf, "epoch": -1}
+    if cfg.resume:
+        start, history, best = _load_train_state(out, model, opt)
+    else:
+        torch.manual_seed(cfg.seed + 1000 * d.rank)  # per-rank dropout / latent noise
+    ddp_model = model
+    if d.world > 1:
+        ddp_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[d.device.index] if d.device.type == "cuda" else None
+        )
+    train_data = _tensors(ds.train, d.device)
+    eval_data = _tensors(ds.eval, d.device)
+    sampler = DistributedSampler(
+        range(len(train_data[0])), num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed
+    )
+    per_rank_batch = hp.batch_size // d.world
+    meta = _ckpt_meta(ds)
+    train_cfg = {**dataclasses.asdict(cfg), "resolved": dataclasses.asdict(hp), "world_size": d.world}
+    initial = _evaluate(model, eval_data, d, use_current) if start == 0 else {}
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+
+    bar = None
+    if d.main and cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=(hp.epochs - start) * len(sampler) * d.world, unit="sample", dynamic_ncols=True)
+    try:
+        for epoch in range(start, hp.epochs):
+            t0 = time.perf_counter()
+            sampler.set_epoch(epoch)
+            lam_kl = kl_weight_at(epoch, cfg.kl_weight, hp.kl_anneal_epochs)
+            if bar is not None:
+                bar.set_description(f"epoch {epoch + 1}/{hp.epochs}")
+            row = {"epoch": epoch}
+            row |= _train_epoch(
+                model, ddp_model, opt, train_data, sampler, per_rank_batch, lam_kl, cfg, use_current, d, bar
+            )
+            train_seconds = time.perf_counter() - t0
+            row |= _evaluate(model, eval_data, d, use_current)
+            row |= {
+                "kl_weight": lam_kl,
+                "lr": hp.lr,
+                "seconds": time.perf_counter() - t0,
+                "samples_per_s": len(sampler) * d.world / train_seconds,
+            }
+            improved = row["eval_ref"] < best["eval_ref"]
+            row["best"] = improved
+            history.append(row)
+            if bar is not None:
+                bar.set_postfix(ref=f"{row['train_ref']:.4f}", eval=f"{row['eval_ref']:.4f}")
+            if not d.main:
+                continue
+            _write_metrics(out, history)
+            if improved:
+                best = {"eval_ref": row["eval_ref"], "epoch": epoch}
+                save_checkpoint(
+                    out / BEST, model=model, train_config=train_cfg, epoch=epoch, metrics=row, **meta
+                )
+            last = epoch == hp.epochs - 1
+            if (epoch + 1) % cfg.checkpoint_every == 0 or last:
+                save_checkpoint(
+                    out / f"epoch_{epoch + 1:04d}.pt",
+                    model=model,
+                    train_config=train_cfg,
+                    epoch=epoch,
+                    metrics=row,
+                    **meta,
+                )
+                _prune(out, cfg.keep_checkpoints)
+                _save_train_state(out / TRAIN_STATE, model, opt, epoch, history, best)
+    finally:
+        if bar is not None:
+            bar.close()
+    if d.world > 1:
+        dist.barrier()  # rank 0's files are complete before anyone returns
+    return TrainResult(best_path=out / BEST, history=history, initial_eval=initial, out=out)
+
+
+def main(cfg: Config) -> int:
+    result = train(cfg)
+    if int(os.environ.get("RANK", "0")) == 0 and result.history:
+        last = result.history[-1]
+        print(
+            f"trained {len(result.history)} epochs: eval_ref {last['eval_ref']:.5f}; "
+            f"best {result.best_path} (epoch {min(result.history, key=lambda r: r['eval_ref'])['epoch']})"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    import tyro
+
+    raise SystemExit(main(tyro.cli(Config)))
