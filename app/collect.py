@@ -1,0 +1,174 @@
+"""`cat-studio collect`: scripted demonstrations in sim, written as episode files.
+
+Each job (task, object, seed) runs `app.rollout.run_episode` with the task's
+scripted operator and writes through `app.recorder.Recorder`, in parallel
+worker processes (spawn: every worker builds its own MuJoCo scenes). Presets
+reproduce the paper's dataset compositions (appendix "Dataset Details"):
+  paper:  50 `grasp` demos for each of the 10 objects + 50 `free_space` (550)
+  bottle: 100 `bottle_hold` demos (the scene draws the pour; the paper pours 250 g)
+  card:   150 `card_pick` demos
+File names are `<task>[_<object>]_s<seed>.h5`, so parallel workers never collide.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from hands.errors import CatStudioError
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    object: str | None
+    seed: int
+    scene_target: str  # "module:Class" from scenes.SCENES, so workers resolve the same class
+    operator: str
+
+    @property
+    def name(self) -> str:
+        return "_".join([self.task] + ([self.object] if self.object else []) + [f"s{self.seed:06d}"])
+
+
+@dataclass(frozen=True)
+class Config:
+    """Record scripted demonstrations in sim to HDF5 episode files."""
+
+    task: str | None = None  # scene name (scenes.SCENES); not needed with --preset
+    episodes: int = 10  # number of demos for --task
+    out: Path = Path("recordings/sim")  # output folder
+    object: str | None = None  # object for scenes that take one (e.g. grasp)
+    preset: Literal["paper", "bottle", "card"] | None = None  # a paper dataset composition
+    workers: int = 1  # worker processes (1: run in this process)
+    seed: int = 0  # first seed; job i uses seed + i
+    operator: str = "demonstrator"  # scripted operator (scenes.make_operator)
+
+
+class CollectError(CatStudioError):
+    """Bad collect arguments (unknown task or object, nothing to do)."""
+
+
+def _target(task: str) -> str:
+    from scenes import SCENES, UnknownSceneError
+
+    if task not in SCENES:
+        raise UnknownSceneError(f"unknown task {task!r}; available: {', '.join(SCENES)}")
+    return SCENES[task]
+
+
+def plan_jobs(cfg: Config) -> list[Job]:
+    """The (task, object, seed) list for a config; seeds are unique within a run."""
+    if cfg.preset is not None:
+        if cfg.task is not None or cfg.object is not None:
+            raise CollectError("--preset sets the tasks and objects itself; drop --task/--object")
+        if cfg.preset == "paper":
+            from scenes.objects import OBJECTS
+
+            plan = [("grasp", obj, 50) for obj in OBJECTS] + [("free_space", None, 50)]
+        elif cfg.preset == "bottle":
+            plan = [("bottle_hold", None, 100)]
+        else:
+            plan = [("card_pick", None, 150)]
+    else:
+        if cfg.task is None:
+            raise CollectError("give --task TASK (or --preset paper|bottle|card)")
+        if cfg.episodes < 1:
+            raise CollectError(f"--episodes must be >= 1, got {cfg.episodes}")
+        if cfg.object is not None:
+            from scenes.objects import get_object
+
+            get_object(cfg.object)  # a clear error listing the objects
+        plan = [(cfg.task, cfg.object, cfg.episodes)]
+    jobs, seed = [], cfg.seed
+    for task, obj, count in plan:
+        target = _target(task)
+        for _ in range(count):
+            jobs.append(Job(task=task, object=obj, seed=seed, scene_target=target, operator=cfg.operator))
+            seed += 1
+    return jobs
+
+
+# --- worker side ------------------------------------------------------------------------
+_WORKER: dict = {}  # per process: out dir, recorder, scenes by (task, object)
+
+
+def _init_worker(out: str) -> None:
+    from app.recorder import Recorder
+
+    _WORKER.clear()
+    _WORKER["recorder"] = Recorder(out)
+    _WORKER["scenes"] = {}
+
+
+def _run_job(job: Job) -> dict:
+    """Run one job in this process; never raises (the error goes back in the result)."""
+    from app.rollout import run_episode
+    from scenes import SCENES, make_operator, make_scene
+
+    result = {"task": job.task, "object": job.object, "seed": job.seed, "error": None}
+    try:
+        SCENES.setdefault(job.task, job.scene_target)
+        key = (job.task, job.object)
+        if key not in _WORKER["scenes"]:
+            kwargs = {"object_name": job.object} if job.object else {}
+            scene = make_scene(job.task, seed=job.seed, **kwargs)
+            _WORKER["scenes"][key] = (scene, make_operator(job.operator, scene))
+        scene, operator = _WORKER["scenes"][key]
+        rec = _WORKER["recorder"]
+        out = run_episode(scene, operator, recorder=rec, seed=job.seed, name=job.name)
+        rec.wait()
+        if rec.error is not None:
+            raise rec.error
+        result.update(success=out["success"], frames=out["frames"], path=out["path"])
+    except Exception as exc:  # noqa: BLE001 - one failed job must not end the collection
+        result["error"] = f"{type(exc).__name__}: {exc}"
+    return result
+
+
+def collect(jobs: list[Job], out: Path, workers: int = 1, progress: bool = True) -> list[dict]:
+    """Run the jobs, `workers` processes at a time; returns one result dict per job."""
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=len(jobs), desc="collect", unit="ep", disable=not progress)
+    results = []
+    if workers <= 1:
+        _init_worker(str(out))
+        try:
+            for job in jobs:
+                results.append(_run_job(job))
+                bar.update()
+        finally:
+            _WORKER["recorder"].close()
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out),)) as pool:
+            for res in pool.imap_unordered(_run_job, jobs):
+                results.append(res)
+                bar.update()
+            pool.close()
+            pool.join()  # workers' recorders are daemon threads: every job already waited for its file
+    bar.close()
+    return results
+
+
+def main(cfg: Config) -> int:
+    jobs = plan_jobs(cfg)
+    results = collect(jobs, Path(cfg.out), workers=cfg.workers)
+    failed = [r for r in results if r["error"]]
+    done = [r for r in results if not r["error"]]
+    flags = [bool(r["success"]) for r in done if r.get("success") is not None]
+    rate = f"{100.0 * sum(flags) / len(flags):.1f} %" if flags else "n/a"
+    print(
+        f"collect: {len(done)} episodes in {cfg.out} ({sum(r['frames'] for r in done)} frames), success {rate}"
+    )
+    for r in failed[:10]:
+        print(f"  failed: {r['task']} {r['object'] or ''} seed {r['seed']}: {r['error']}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+__all__ = ["Config", "Job", "collect", "main", "plan_jobs"]

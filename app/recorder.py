@@ -1,0 +1,376 @@
+"""Crash-safe demo recorder: the control loop hands frames over, a writer thread writes them.
+
+Why a thread and a queue: the control loop runs at 30 Hz and must never wait
+on disk. `add_frame` only copies a few small arrays and puts the frame on an
+unbounded queue (no I/O on the caller's thread); `stop` only enqueues the
+close-and-rename, so the operator never waits for a save.
+
+On disk an episode is `<name>.h5.partial` (schema: `crp.episode`) until the
+writer renames it atomically to `<name>.h5` after `stop(keep=True)`. The
+writer appends in batches and flushes the HDF5 file after each batch, at
+least every `flush_interval` s; after a crash (even SIGKILL) the partial file
+is readable up to its last flush, and `recover(out_dir)` turns it into
+`<name>.recovered.h5` (or moves an unreadable one aside as `<name>.corrupt`).
+
+Errors (unwritable folder, full disk, a malformed frame) never escape from the
+writer thread into the void: the recording stops, the error is kept in
+`Recorder.error`, passed to `on_error`, and raised as `RecorderError` by the
+next `add_frame`/`stop` call. `start` clears it.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from crp.episode import EpisodeError, EpisodeMeta, EpisodeWriter, read_episode
+from hands.errors import CatStudioError
+
+PARTIAL = ".h5.partial"
+
+
+class RecorderError(CatStudioError):
+    """Recording failed (folder not writable, disk full, bad frame); the message says which file and why."""
+
+
+def _vec(x) -> np.ndarray:
+    return np.array(x, dtype=np.float64, copy=True)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One control tick. Arrays are copied on construction (the caller may reuse its buffers).
+
+    t:                  s, stamp of the measured state
+    q, dq, current:     (n,) measured rad, rad/s, raw current in the hand's unit
+    q_cmd:              (n,) rad, the operator's target (the CRP label)
+    q_ref:              (n,) rad, the target actually sent
+    wrist_pos/quat:     (3,) m / (4,) wxyz, measured wrist pose
+    wrist_target_pos/quat: (3,) m / (4,) wxyz, wrist target sent
+    goal:               (9,) task-level goal pose (position + 6D rotation) or None
+    sim:                privileged sim-only arrays by name (fixed shapes within an episode)
+    """
+
+    t: float
+    q: np.ndarray
+    dq: np.ndarray
+    current: np.ndarray
+    q_cmd: np.ndarray
+    q_ref: np.ndarray
+    wrist_pos: np.ndarray
+    wrist_quat: np.ndarray
+    wrist_target_pos: np.ndarray
+    wrist_target_quat: np.ndarray
+    goal: np.ndarray | None = None
+    sim: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("q", "dq", "current", "q_cmd", "q_ref", "wrist_pos", "wrist_quat"):
+            object.__setattr__(self, name, _vec(getattr(self, name)))
+        object.__setattr__(self, "wrist_target_pos", _vec(self.wrist_target_pos))
+        object.__setattr__(self, "wrist_target_quat", _vec(self.wrist_target_quat))
+        if self.goal is not None:
+            object.__setattr__(self, "goal", _vec(self.goal))
+        object.__setattr__(self, "sim", {k: _vec(v) for k, v in self.sim.items()})
+
+
+def _columns(frames: list[Frame]) -> dict[str, np.ndarray]:
+    """Stack frames into the episode's datasets (see crp.episode for the layout)."""
+    cols = {
+        "time": np.array([f.t for f in frames], dtype=np.float64),
+        "observations/qpos": np.stack([f.q for f in frames]),
+        "observations/qvel": np.stack([f.dq for f in frames]),
+        "observations/current": np.stack([f.current for f in frames]),
+        "observations/wrist_pos": np.stack([f.wrist_pos for f in frames]),
+        "observations/wrist_quat": np.stack([f.wrist_quat for f in frames]),
+        "action": np.stack([f.q_cmd for f in frames]),
+        "q_ref": np.stack([f.q_ref for f in frames]),
+        "wrist_target": np.stack([np.concatenate([f.wrist_target_pos, f.wrist_target_quat]) for f in frames]),
+    }
+    first = frames[0]
+    if first.goal is not None:
+        if any(f.goal is None for f in frames):
+            raise RecorderError("frame goal is missing after earlier frames carried one")
+        cols["observations/goal"] = np.stack([f.goal for f in frames])
+    for name in first.sim:
+        try:
+            cols[f"sim/{name}"] = np.stack([f.sim[name] for f in frames])
+        except (KeyError, ValueError) as exc:
+            raise RecorderError(
+                f"sim entry {name!r} missing or changing shape between frames: {exc}"
+            ) from None
+    return cols
+
+
+@dataclass
+class _Take:
+    """The writer thread's view of one episode in progress."""
+
+    partial: Path
+    final: Path
+    meta: EpisodeMeta
+    writer: EpisodeWriter | None = None
+    pending: list = field(default_factory=list)
+    last_flush: float = 0.0
+    failed: bool = False
+
+
+class Recorder:
+    """Records episodes into `out_dir`, one HDF5 file each.
+
+    flush_interval: s, longest time a frame stays only in memory (<= 1 s).
+    on_error:       called (from the writer thread) with the RecorderError when recording fails.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | Path,
+        *,
+        flush_interval: float = 0.5,
+        on_error: Callable[[RecorderError], None] | None = None,
+    ):
+        if not 0 < flush_interval <= 1.0:
+            raise ValueError(f"flush_interval must be in (0, 1] s, got {flush_interval}")
+        self.out_dir = Path(out_dir)
+        self.flush_interval = flush_interval
+        self.on_error = on_error
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._error: RecorderError | None = None
+        self._active: Path | None = None  # final path of the take in progress
+        self._seq = 0
+        self._reserved: set[Path] = set()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="cat-recorder", daemon=True)
+        self._thread.start()
+
+    # --- caller side (control loop) -------------------------------------------------
+    @property
+    def error(self) -> RecorderError | None:
+        """The error that stopped the current recording, if any."""
+        return self._error
+
+    @property
+    def active(self) -> Path | None:
+        """Final path of the episode started and not yet stopped (even if it failed)."""
+        return self._active
+
+    @property
+    def recording(self) -> bool:
+        return self._active is not None and self._error is None
+
+    def start(self, meta: EpisodeMeta, name: str | None = None) -> Path:
+        """Begin an episode; returns the path the finished file will have (`<name>.h5`).
+
+        Checks the folder is writable here (a clear error now beats a lost take);
+        the file itself is created by the writer thread.
+        """
+        if self._closed:
+            raise RecorderError("start() on a closed Recorder")
+        if self._active is not None:
+            raise RecorderError(f"start() while {self._active.name} is still recording; call stop() first")
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RecorderError(f"cannot create recording folder {self.out_dir}: {exc}") from None
+        if not os.access(self.out_dir, os.W_OK | os.X_OK):
+            raise RecorderError(f"recording folder {self.out_dir} is not writable")
+        final = self._unique_path(name or self._default_name(meta))
+        self._error = None
+        self._active = final
+        self._queue.put(("start", _Take(partial=_partial_of(final), final=final, meta=meta.stamped())))
+        return final
+
+    def add_frame(self, frame: Frame) -> None:
+        """Queue one frame (never touches the disk). Raises RecorderError if recording failed."""
+        if self._error is not None:
+            raise self._error
+        if self._active is None:
+            raise RecorderError("add_frame() while not recording; call start() first")
+        self._queue.put(frame)
+
+    def stop(self, keep: bool = True, metrics: dict | None = None) -> Path | None:
+        """End the episode without waiting for the disk.
+
+        keep=True: the writer finishes the file (with `metrics` as its metrics
+        attribute) and renames it to the returned path; `wait()` to be sure it is there.
+        keep=False: the take is deleted; returns None.
+        Raises RecorderError if the recording had failed (the take is then left as a partial).
+        """
+        if self._active is None:
+            raise RecorderError("stop() while not recording")
+        final, self._active = self._active, None
+        self._queue.put(("stop", keep, metrics))
+        if not keep:
+            self._reserved.discard(final)
+        if self._error is not None:
+            raise self._error
+        return final if keep else None
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until everything queued so far is on disk (for tests and shutdown)."""
+        done = threading.Event()
+        self._queue.put(("barrier", done))
+        if not done.wait(timeout):
+            raise RecorderError(f"recorder writer did not catch up within {timeout} s")
+
+    def close(self) -> None:
+        """Finish all writes and end the writer thread. An episode still recording is flushed and
+        left as `<name>.h5.partial` (with a warning) for `recover()`, never silently dropped."""
+        if self._closed:
+            return
+        if self._active is not None:
+            warnings.warn(f"Recorder closed while recording {self._active.name}; left as a partial file")
+            self._queue.put(("abandon",))
+            self._active = None
+        self._closed = True
+        self._queue.put(("close",))
+        self._thread.join()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _default_name(self, meta: EpisodeMeta) -> str:
+        self._seq += 1
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+        parts = [meta.task or "episode", meta.object, stamp, f"{self._seq:03d}"]
+        return "_".join(p for p in parts if p)
+
+    def _unique_path(self, name: str) -> Path:
+        if name.endswith(".h5"):
+            name = name[:-3]
+        if "/" in name or not name:
+            raise RecorderError(f"episode name {name!r} must be a plain file name")
+        path, k = self.out_dir / f"{name}.h5", 1
+        # names handed out earlier count as taken: their files may not exist yet (the writer is async)
+        while path in self._reserved or path.exists() or _partial_of(path).exists():
+            k += 1
+            path = self.out_dir / f"{name}-{k}.h5"
+        self._reserved.add(path)
+        return path
+
+    # --- writer thread ----------------------------------------------------------------
+    def _run(self) -> None:
+        take: _Take | None = None
+        while True:
+            timeout = None
+            if take is not None and take.pending:
+                timeout = max(0.0, take.last_flush + self.flush_interval - time.monotonic())
+            try:
+                msg = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                msg = None
+            try:
+                if isinstance(msg, Frame):
+                    if take is not None and not take.failed:
+                        take.pending.append(msg)
+                        if time.monotonic() - take.last_flush >= self.flush_interval:
+                            self._write_pending(take)
+                elif msg is None:
+                    if take is not None and not take.failed:
+                        self._write_pending(take)
+                elif msg[0] == "start":
+                    take = msg[1]
+                    take.last_flush = time.monotonic()
+                    take.writer = EpisodeWriter(take.partial, take.meta)
+                elif msg[0] == "stop":
+                    if take is not None:
+                        self._finish(take, keep=msg[1], metrics=msg[2])
+                    take = None
+                elif msg[0] == "abandon":
+                    if take is not None and not take.failed:
+                        self._write_pending(take)
+                        take.writer.abort()
+                    take = None
+                elif msg[0] == "barrier":
+                    try:
+                        if take is not None and not take.failed:
+                            self._write_pending(take)
+                    except Exception as exc:  # noqa: BLE001 - reported before the waiter wakes
+                        self._fail(take, exc)
+                    msg[1].set()  # a waiter is released even when the write failed
+                elif msg[0] == "close":
+                    return
+            except Exception as exc:  # noqa: BLE001 - every failure must reach the caller
+                self._fail(take, exc)
+
+    def _write_pending(self, take: _Take) -> None:
+        if take.pending:
+            batch, take.pending = take.pending, []
+            take.writer.append(_columns(batch))
+            take.writer.flush()
+        take.last_flush = time.monotonic()
+
+    def _finish(self, take: _Take, keep: bool, metrics: dict | None) -> None:
+        if take.failed:
+            return  # the partial stays on disk for recover(); the error was reported
+        if not keep:
+            take.writer.abort()
+            take.partial.unlink(missing_ok=True)
+            return
+        self._write_pending(take)
+        if take.writer.n_frames == 0:
+            raise RecorderError(f"{take.final.name}: stop(keep=True) with no frames recorded")
+        take.writer.finish(metrics)
+        os.replace(take.partial, take.final)  # atomic on POSIX: readers never see a half file
+
+    def _fail(self, take: _Take | None, exc: Exception) -> None:
+        where = take.partial if take is not None else self.out_dir
+        err = (
+            exc if isinstance(exc, RecorderError) else RecorderError(f"recording to {where} failed: {exc!r}")
+        )
+        if take is not None:
+            take.failed = True
+            take.pending = []
+            if take.writer is not None:
+                take.writer.abort()
+        self._error = err
+        if self.on_error is not None:
+            try:
+                self.on_error(err)
+            except Exception as cb_exc:  # noqa: BLE001 - a broken callback must not kill the writer
+                warnings.warn(f"Recorder on_error callback raised {cb_exc!r}")
+
+
+def _partial_of(final: Path) -> Path:
+    return final.with_name(final.stem + PARTIAL)
+
+
+def recover(out_dir: str | Path) -> list[Path]:
+    """Rescue the partial files a crash left in `out_dir`; returns the new paths.
+
+    A readable `<name>.h5.partial` becomes `<name>.recovered.h5` (attribute
+    recovered=True, frames up to its last flush); an unreadable one is moved
+    aside to `<name>.corrupt` with a warning. Call it only while no Recorder
+    is writing into `out_dir`.
+    """
+    out = []
+    for partial in sorted(Path(out_dir).glob(f"*{PARTIAL}")):
+        stem = partial.name[: -len(PARTIAL)]
+        try:
+            read_episode(partial)
+            import h5py  # local: only recovery touches the attributes directly
+
+            with h5py.File(partial, "a") as f:
+                f.attrs["recovered"] = True
+            target = partial.with_name(f"{stem}.recovered.h5")
+        except (EpisodeError, OSError) as exc:
+            target = partial.with_name(f"{stem}.corrupt")
+            warnings.warn(f"{partial}: unreadable partial episode moved aside to {target.name}: {exc}")
+        os.replace(partial, target)
+        out.append(target)
+    return out
+
+
+__all__ = ["Frame", "Recorder", "RecorderError", "recover"]

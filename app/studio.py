@@ -1,0 +1,281 @@
+"""`cat-studio studio`: the browser teleoperation studio.
+
+Opens viser on http://127.0.0.1:8080 (the 3D view, inputs, Assist control,
+recording, status) and, with `--rerun serve`, Rerun's web viewer for the
+live plots. The control loop runs on its own thread at `--hz`; in sim each
+tick advances the scene by one control period.
+
+`Studio(cfg)` builds everything in-process (tests use it with free ports);
+`main(cfg)` runs it until Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from app.assist import CRP_CURRENT, CRP_NO_CURRENT
+from app.loop import ControlLoop, LoopConfig
+from app.telemetry import Telemetry, TelemetryConfig
+from app.ui import SnapshotSink, StudioUI, UIContext
+from app.ui_record import RecordingSession
+from hands.errors import CatStudioError
+from hands.spec import HandSpec, get_hand
+
+CHECKPOINT_DIR = Path(__file__).resolve().parents[1] / "crp" / "checkpoints"
+
+
+class StudioError(CatStudioError):
+    """The studio could not start (bad flags, missing backend)."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """Browser teleoperation studio."""
+
+    hand: Literal["leap", "dex3"] = "leap"
+    """which hand"""
+    task: str = "grasp"
+    """sim task scene (scenes.SCENES)"""
+    object: str | None = "foam_cup"
+    """object of the task, where the task takes one"""
+    backend: Literal["sim", "leap", "dex3"] = "sim"
+    """sim, or a real hand"""
+    port: str = "/dev/ttyUSB0"
+    """LEAP: serial port of the Dynamixel bus"""
+    side: Literal["left", "right"] = "left"
+    """Dex3: which hand"""
+    iface: str = "eth0"
+    """Dex3: network interface for DDS"""
+    rerun: Literal["serve", "spawn", "save", "off"] = "serve"
+    """Rerun telemetry: local web viewer, native viewer, save to --rerun-path, or off"""
+    rerun_path: Path | None = None
+    """.rrd file for --rerun save"""
+    rerun_web_port: int = 9090
+    rerun_grpc_port: int = 9876
+    host: str = "127.0.0.1"
+    """bind address of the UI; anything but loopback needs --allow-remote"""
+    allow_remote: bool = False
+    http_port: int = 8080
+    """UI port"""
+    hz: float = 30.0
+    """control rate, ticks/s"""
+    out: Path = Path("recordings")
+    """folder for recorded episodes"""
+    checkpoints: Path = CHECKPOINT_DIR
+    """folder searched for CRP checkpoints (*.pt)"""
+    episode_rrd: bool = True
+    """also save each kept episode's telemetry as .rrd beside its HDF5 file"""
+    keypoint_port: int = 0
+    """WebSocket port for the keypoint stream on 127.0.0.1 (0: off)"""
+    seed: int = 0
+
+
+def hand_name(cfg: Config) -> str:
+    return "leap" if cfg.hand == "leap" else f"dex3_{cfg.side}"
+
+
+def find_checkpoints(folder: Path, spec: HandSpec) -> dict[str, list[Path]]:
+    """CRP mode -> checkpoints in `folder` for this hand, by name: `<hand>_..._no_current.pt` is w/o current.
+
+    The layout is checked again when one is loaded (a mismatch is an error).
+    """
+    family = spec.name.split("_")[0]
+    out: dict[str, list[Path]] = {CRP_NO_CURRENT: [], CRP_CURRENT: []}
+    if not Path(folder).is_dir():
+        return out
+    for path in sorted(Path(folder).glob("*.pt")):
+        if not path.name.startswith(family):
+            continue
+        out[CRP_NO_CURRENT if "no_current" in path.stem else CRP_CURRENT].append(path)
+    return out
+
+
+def _real_hand(cfg: Config, spec: HandSpec):
+    try:
+        if cfg.backend == "leap":
+            from hands.leap import LeapHand
+
+            return LeapHand(spec, port=cfg.port)
+        from hands.dex3 import Dex3Hand
+
+        return Dex3Hand(spec, iface=cfg.iface)
+    except ImportError as exc:
+        raise StudioError(f"backend {cfg.backend!r} is not available: {exc}") from None
+
+
+def _qpos_idx(model, spec: HandSpec) -> np.ndarray:
+    return np.array([model.jnt_qposadr[model.joint(n).id] for n in spec.joint_names])
+
+
+class Studio:
+    """Everything the studio runs, started in-process. `hand`/`scene` override what cfg would build."""
+
+    def __init__(self, cfg: Config, *, hand=None, scene=None):
+        if cfg.host not in ("127.0.0.1", "localhost", "::1") and not cfg.allow_remote:
+            raise StudioError(
+                f"--host {cfg.host} exposes the hand controls to the network; add --allow-remote to do so"
+            )
+        if cfg.hand == "leap" and cfg.backend == "dex3" or cfg.hand == "dex3" and cfg.backend == "leap":
+            raise StudioError(f"--backend {cfg.backend} drives the {cfg.backend} hand, not --hand {cfg.hand}")
+        self.cfg = cfg
+        self.spec = get_hand(hand_name(cfg)) if hand is None else hand.spec
+        self.scene = scene
+        if hand is None:
+            if cfg.backend == "sim":
+                from scenes import make_scene
+
+                kwargs = {"object": cfg.object} if cfg.object else {}
+                self.scene = make_scene(cfg.task, seed=cfg.seed, **kwargs)
+                hand = self.scene.hand
+                if hand.spec.name != self.spec.name:
+                    raise StudioError(f"task {cfg.task!r} uses hand {hand.spec.name}, not {self.spec.name}")
+            else:
+                hand = _real_hand(cfg, self.spec)
+        self.hand = hand
+        self.model = getattr(hand, "model", None)
+        if self.model is None:
+            from hands.models import build_hand_mjspec
+
+            self.model = build_hand_mjspec(self.spec).compile()
+        self.loop = ControlLoop(hand, LoopConfig(hz=cfg.hz), scene=self.scene)
+        self.telemetry: Telemetry | None = None
+        if cfg.rerun != "off" or cfg.episode_rrd:
+            self.telemetry = Telemetry(
+                self.spec,
+                TelemetryConfig(
+                    mode=cfg.rerun,
+                    path=cfg.rerun_path,
+                    web_port=cfg.rerun_web_port,
+                    grpc_port=cfg.rerun_grpc_port,
+                ),
+            )
+            self.loop.sinks.append(self.telemetry)
+        qpos_idx = _qpos_idx(self.model, self.spec)
+        self.snapshots = SnapshotSink(hand, self.model, qpos_idx)
+        self.loop.sinks.append(self.snapshots)
+        self.session = RecordingSession(
+            self.loop, cfg.out, self._meta, telemetry=self.telemetry if cfg.episode_rrd else None
+        )
+        self.server = None
+        self.ui: StudioUI | None = None
+        self.keypoints = None
+        self._qpos_idx = qpos_idx
+
+    def _meta(self):
+        from crp.episode import EpisodeMeta
+
+        assist = self.loop._assists.get(self.loop.mode)
+        return EpisodeMeta.for_hand(
+            self.spec,
+            task=self.cfg.task if self.scene is not None else "",
+            object=(self.cfg.object or "") if self.scene is not None else "",
+            operator="human",
+            seed=self.cfg.seed,
+            assist_mode=self.loop.mode,
+            checkpoint=getattr(assist, "checkpoint", None) or "",
+        )
+
+    def _ik(self):
+        try:
+            from hands.retarget import FingertipIK
+        except ImportError:
+            return None, None, None
+        ik = FingertipIK(self.spec, self.model)
+        palm = self.model.body(ik.frame_body).id
+        sites = np.array([self.model.site(s).id for s in self.spec.fingertip_sites])
+        return ik, palm, sites
+
+    def start(self) -> Studio:
+        import viser
+
+        from app.retrain import RetrainManager
+
+        cfg = self.cfg
+        self.snapshots(self.loop.step_once())  # a first state for the view before the browser connects
+        self.server = viser.ViserServer(host=cfg.host, port=cfg.http_port, verbose=False)
+        ik, palm, sites = self._ik()
+        wrist = self.hand.wrist_target() if hasattr(self.hand, "wrist_target") else None
+        ctx = UIContext(
+            spec=self.spec,
+            backend=cfg.backend if cfg.backend != "sim" else f"sim ({cfg.task})" if self.scene else "sim",
+            model=self.model,
+            qpos_idx=self._qpos_idx,
+            session=self.session,
+            checkpoints=find_checkpoints(cfg.checkpoints, self.spec),
+            rerun_url=None if self.telemetry is None else self.telemetry.url,
+            telemetry=self.telemetry,
+            retrain=RetrainManager(self.spec, Path(cfg.out) / "retrain"),
+            ik=ik,
+            palm_body=palm,
+            site_ids=sites,
+            wrist_target=wrist,
+        )
+        self.ui = StudioUI(self.server, self.loop, ctx, self.snapshots)
+        self._start_keypoints()
+        self.loop.start()
+        return self
+
+    def _start_keypoints(self) -> None:
+        if not self.cfg.keypoint_port:
+            return
+        try:
+            from app.keypoint_server import KeypointServer
+        except ImportError as exc:
+            self.loop.warn(f"keypoint stream unavailable: {exc}")
+            return
+        self.keypoints = KeypointServer("127.0.0.1", self.cfg.keypoint_port, self.spec)
+        self.keypoints.start()
+        self.loop.add_stream(self.keypoints)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.cfg.host}:{self.server.get_port()}"
+
+    def close(self) -> None:
+        self.loop.stop()
+        if self.ui is not None:
+            self.ui.close()
+        if self.keypoints is not None:
+            self.keypoints.close()
+        self.session.close()
+        if self.ctx_retrain is not None:
+            self.ctx_retrain.cancel()
+        if self.telemetry is not None:
+            self.telemetry.close()
+        if self.server is not None:
+            self.server.stop()
+        self.hand.close()
+
+    @property
+    def ctx_retrain(self):
+        return None if self.ui is None else self.ui.ctx.retrain
+
+
+def main(cfg: Config) -> int:
+    if cfg.host not in ("127.0.0.1", "localhost", "::1") and cfg.allow_remote:
+        print(f"WARNING: the studio listens on {cfg.host}: anyone who reaches it can drive the hand")
+    try:
+        studio = Studio(cfg).start()
+    except CatStudioError as exc:
+        print(f"cat-studio studio: {exc}")
+        return 2
+    print(f"CAT Studio: {studio.url}  ({studio.spec.display_name}, backend {cfg.backend}, {cfg.hz:g} Hz)")
+    if studio.telemetry is not None and studio.telemetry.url:
+        print(f"Rerun viewer: {studio.telemetry.url}")
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        while not done.wait(0.5):
+            if studio.loop.error is not None:
+                print(f"control loop stopped: {studio.loop.error}")
+                return 1
+    finally:
+        studio.close()
+    return 0

@@ -1,0 +1,340 @@
+"""Rerun telemetry for the studio: per-joint signals grouped by finger, contacts, events, timing.
+
+Entity layout (one time axis, `time` = the hand's stamp in s, plus `tick`):
+
+    hand/{finger}/current/{joint}/raw       current in spec.current_unit, as measured
+    hand/{finger}/current/{joint}/smooth    causal median(k) then mean(k) of the raw current
+    hand/{finger}/position/{joint}/q        measured position, rad
+    hand/{finger}/position/{joint}/q_cmd    operator command, rad
+    hand/{finger}/position/{joint}/crp      target sent (the CRP under a CRP mode), rad
+    contact/{finger}                        sim fingertip normal force, N
+    timing/{stage}                          loop stage time, ms
+    events                                  mode changes, recording events, warnings (TextLog)
+
+The loop calls `submit(record)` (a non-blocking put into a bounded queue:
+when full the record is dropped and counted); a worker thread batches what
+arrived and sends it with `send_columns`. Rerun is never called on the
+control thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import queue
+import threading
+import urllib.parse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from hands.errors import CatStudioError
+from hands.spec import HandSpec
+
+RerunMode = Literal["serve", "spawn", "save", "off"]
+
+
+class TelemetryError(CatStudioError):
+    """Rerun could not be set up (bad mode, missing path, viewer failed to start)."""
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    """mode: serve (local web viewer), spawn (native viewer), save (to `path`), off.
+    web_port / grpc_port: serve-mode ports on 127.0.0.1. queue_size: records buffered
+    before dropping. batch_s: s between batches. smooth_k: window of the smoothed current."""
+
+    mode: RerunMode = "serve"
+    path: Path | None = None
+    web_port: int = 9090
+    grpc_port: int = 9876
+    queue_size: int = 512
+    batch_s: float = 0.1
+    smooth_k: int = 5
+
+
+def blueprint(spec: HandSpec):
+    """Plots by finger: for each finger, its currents above its positions; contacts, timing and events aside."""
+    import rerun.blueprint as rrb
+
+    fingers = [
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin=f"/hand/{f}/current", name=f"{f}: current ({spec.current_unit})"),
+            rrb.TimeSeriesView(origin=f"/hand/{f}/position", name=f"{f}: q / q_cmd / CRP (rad)"),
+        )
+        for f, _ in spec.fingers
+    ]
+    side = rrb.Vertical(
+        rrb.TimeSeriesView(origin="/contact", name="fingertip force (N)"),
+        rrb.TimeSeriesView(origin="/timing", name="loop timing (ms)"),
+        rrb.TextLogView(origin="/events", name="events"),
+    )
+    return rrb.Blueprint(rrb.Horizontal(rrb.Grid(*fingers), side, column_shares=[3, 1]), collapse_panels=True)
+
+
+def joint_paths(spec: HandSpec) -> list[tuple[str, str]]:
+    """(finger, joint) per joint, in spec order."""
+    finger_of = {}
+    for finger, idx in spec.fingers:
+        for i in idx:
+            finger_of[i] = finger
+    return [(finger_of.get(i, "other"), name) for i, name in enumerate(spec.joint_names)]
+
+
+class CausalSmoother:
+    """Median over the last k samples, then mean over the last k medians (per joint, causal)."""
+
+    def __init__(self, n: int, k: int):
+        self.raw: collections.deque[np.ndarray] = collections.deque(maxlen=k)
+        self.med: collections.deque[np.ndarray] = collections.deque(maxlen=k)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        self.raw.append(np.asarray(x, dtype=np.float64))
+        self.med.append(np.median(np.stack(self.raw), axis=0))
+        return np.mean(np.stack(self.med), axis=0)
+
+
+class _Sink:
+    """One Rerun recording and what it needs to close."""
+
+    def __init__(self, rec, path: Path | None = None, final: Path | None = None):
+        self.rec = rec
+        self.path = path
+        self.final = final
+
+
+class Telemetry:
+    """Streams loop records to Rerun from a worker thread. `url`: the viewer URL in serve mode."""
+
+    stage = "telemetry"
+
+    def __init__(self, spec: HandSpec, cfg: TelemetryConfig = TelemetryConfig(), app_id: str = "cat_studio"):
+        self.spec = spec
+        self.cfg = cfg
+        self.app_id = app_id
+        self.url: str | None = None
+        self.dropped = 0
+        self.sent = 0
+        self._paths = joint_paths(spec)
+        self._q: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
+        self._episode_open = False
+        self._stop = threading.Event()
+        self._smoother = CausalSmoother(spec.n_joints, cfg.smooth_k)
+        self._episode: _Sink | None = None
+        self._main: _Sink | None = None
+        if cfg.mode not in ("serve", "spawn", "save", "off"):
+            raise TelemetryError(f"unknown --rerun mode {cfg.mode!r}; choose serve, spawn, save or off")
+        if cfg.mode != "off":
+            self._main = _Sink(self._open_main())
+        self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
+        self._thread.start()
+
+    # --- set-up --------------------------------------------------------------------------
+    def _new_stream(self):
+        import rerun as rr
+
+        return rr.RecordingStream(self.app_id)
+
+    def _open_main(self):
+        import rerun as rr
+
+        rec = self._new_stream()
+        bp = blueprint(self.spec)
+        if self.cfg.mode == "save":
+            if self.cfg.path is None:
+                raise TelemetryError("--rerun save needs --rerun-path PATH.rrd")
+            path = Path(self.cfg.path)
+            if path.suffix != ".rrd":
+                raise TelemetryError(f"--rerun-path {path} must end in .rrd")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            rec.set_sinks(rr.FileSink(str(path)), default_blueprint=bp)
+        elif self.cfg.mode == "spawn":
+            try:
+                rec.spawn(default_blueprint=bp)
+            except Exception as exc:
+                raise TelemetryError(f"could not spawn the Rerun viewer: {exc}") from exc
+        else:  # serve: gRPC and the web viewer on this machine only
+            sink = rr.GrpcServerSink(bind_ip="127.0.0.1", port=self.cfg.grpc_port)
+            rec.set_sinks(sink, default_blueprint=bp)
+            uri = sink.uri
+            try:
+                rr.serve_web_viewer(web_port=self.cfg.web_port, open_browser=False, connect_to=uri)
+            except Exception as exc:
+                raise TelemetryError(
+                    f"could not serve the Rerun web viewer on port {self.cfg.web_port}: {exc}"
+                )
+            # renderer=webgl: headless / GPU-less browsers have no WebGPU
+            self.url = (
+                f"http://127.0.0.1:{self.cfg.web_port}/?url={urllib.parse.quote(uri, safe='')}&renderer=webgl"
+            )
+        return rec
+
+    # --- loop side -----------------------------------------------------------------------
+    def __call__(self, record) -> None:
+        """Tick sink: never blocks; a full queue drops the record and counts it."""
+        self.submit(record)
+
+    def submit(self, record) -> None:
+        if self._main is None and not self._episode_open:
+            return
+        try:
+            self._q.put_nowait(("data", record))
+        except queue.Full:
+            self.dropped += 1
+
+    def _control(self, kind: str, arg) -> None:
+        # Control items share the data queue so they keep their order relative to the
+        # records; they are never dropped (the caller is a UI thread and may wait briefly).
+        try:
+            self._q.put((kind, arg), timeout=2.0)
+        except queue.Full:
+            raise TelemetryError(
+                f"telemetry worker is not draining its queue; {kind!r} not delivered"
+            ) from None
+
+    def event(self, text: str) -> None:
+        """A text event outside the loop's records (e.g. from the UI)."""
+        if self._main is not None or self._episode_open:
+            self._control("event", text)
+
+    def begin_episode(self, path: Path) -> None:
+        """Also write every record from now on to `path` (an .rrd beside the episode)."""
+        self._episode_open = True
+        self._control("begin", Path(path))
+
+    def end_episode(self, keep: bool, final: Path | None = None) -> None:
+        """Finish the episode recording: kept ones move to `final` (default: the path given), others go."""
+        self._control("end", (keep, None if final is None else Path(final)))
+        self._episode_open = False
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until everything submitted so far has been sent (tests, shutdown)."""
+        done = threading.Event()
+        self._control("flush", done)
+        return done.wait(timeout)
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self.flush()
+        self._stop.set()
+        self._thread.join(5.0)
+        for sink in (self._episode, self._main):
+            if sink is not None:
+                sink.rec.flush()
+                sink.rec.disconnect()
+        self._episode = self._main = None
+
+    # --- worker --------------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            items = []
+            try:
+                items.append(self._q.get(timeout=self.cfg.batch_s))
+            except queue.Empty:
+                continue
+            while len(items) < 4 * self.cfg.queue_size:
+                try:
+                    items.append(self._q.get_nowait())
+                except queue.Empty:
+                    break
+            batch: list = []
+            for kind, arg in items:
+                if kind == "data":
+                    batch.append(arg)
+                    continue
+                self._send_safely(batch)
+                batch = []
+                try:
+                    self._handle(kind, arg)
+                except Exception as exc:  # keep the worker alive
+                    print(f"[telemetry] {kind} failed: {type(exc).__name__}: {exc}")
+                    if kind == "flush":
+                        arg.set()
+            self._send_safely(batch)
+
+    def _send_safely(self, batch: list) -> None:
+        if not batch:
+            return
+        try:
+            self._send(batch)
+        except Exception as exc:  # count the loss; the loop never sees it
+            self.dropped += len(batch)
+            print(f"[telemetry] send failed: {type(exc).__name__}: {exc}")
+
+    def _handle(self, kind: str, arg) -> None:
+        import rerun as rr
+
+        if kind == "event":
+            for s in self._sinks():
+                s.rec.log("events", rr.TextLog(arg, level="INFO"))
+        elif kind == "begin":
+            if self._episode is not None:
+                self._close_episode(False, None)
+            arg.parent.mkdir(parents=True, exist_ok=True)
+            rec = self._new_stream()
+            rec.set_sinks(rr.FileSink(str(arg)), default_blueprint=blueprint(self.spec))
+            self._episode = _Sink(rec, path=arg)
+        elif kind == "end":
+            self._close_episode(*arg)
+        elif kind == "flush":
+            for s in self._sinks():
+                s.rec.flush()
+            arg.set()
+
+    def _close_episode(self, keep: bool, final: Path | None) -> None:
+        ep, self._episode = self._episode, None
+        if ep is None:
+            return
+        ep.rec.flush()
+        ep.rec.disconnect()
+        if keep:
+            if final is not None and final != ep.path:
+                final.parent.mkdir(parents=True, exist_ok=True)
+                ep.path.replace(final)
+        else:
+            ep.path.unlink(missing_ok=True)
+
+    def _sinks(self) -> list[_Sink]:
+        return [s for s in (self._main, self._episode) if s is not None]
+
+    def _send(self, batch: list) -> None:
+        import rerun as rr
+
+        sinks = self._sinks()
+        n = len(batch)
+        stamps = np.array([r.state.stamp for r in batch], dtype=np.float64)
+        ticks = np.array([r.tick for r in batch], dtype=np.int64)
+        raw = np.stack([np.asarray(r.state.current, dtype=np.float64) for r in batch])
+        smooth = np.stack([self._smoother(row) for row in raw])
+        q = np.stack([np.asarray(r.state.q, dtype=np.float64) for r in batch])
+        q_cmd = np.stack([r.q_cmd for r in batch])
+        crp = np.stack([r.q_ref for r in batch])
+        columns: list[tuple[str, np.ndarray]] = []
+        for j, (finger, joint) in enumerate(self._paths):
+            columns += [
+                (f"hand/{finger}/current/{joint}/raw", raw[:, j]),
+                (f"hand/{finger}/current/{joint}/smooth", smooth[:, j]),
+                (f"hand/{finger}/position/{joint}/q", q[:, j]),
+                (f"hand/{finger}/position/{joint}/q_cmd", q_cmd[:, j]),
+                (f"hand/{finger}/position/{joint}/crp", crp[:, j]),
+            ]
+        if all(r.forces is not None for r in batch):
+            forces = np.stack([r.forces for r in batch])
+            for i, (finger, _) in enumerate(self.spec.fingers[: forces.shape[1]]):
+                columns.append((f"contact/{finger}", forces[:, i]))
+        stages = sorted(set().union(*(r.timings.keys() for r in batch)))
+        for stage in stages:
+            columns.append((f"timing/{stage}", np.array([r.timings.get(stage, np.nan) for r in batch])))
+        index = [rr.TimeColumn("time", duration=stamps), rr.TimeColumn("tick", sequence=ticks)]
+        for sink in sinks:
+            for path, values in columns:
+                sink.rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values))
+            for r in batch:
+                if r.events:
+                    sink.rec.set_time("time", duration=r.state.stamp)
+                    sink.rec.set_time("tick", sequence=r.tick)
+                    for text in r.events:
+                        level = "WARN" if text.startswith("WARNING") else "INFO"
+                        sink.rec.log("events", rr.TextLog(text, level=level))
+        self.sent += n

@@ -1,0 +1,490 @@
+"""The studio's viser GUI: inputs, the Assist control, recording, retraining, status, control hand-over.
+
+Rules (STYLE.md, viser): a callback only records the operator's wish into the
+loop (`set_command`, `set_mode`, ...); the control loop owns the hand. A
+callback's errors become visible warnings. Several browsers may watch: one
+holds control, the others' input is ignored and their widgets reverted.
+Callbacks with no client (our own programmatic updates) are ignored.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.assist import MODE_USES_CURRENT, MODES, RETARGETING, load_crp_assist
+from app.loop import ControlLoop, TickRecord
+from app.ui_record import IDLE, RECORDING, STOPPED, RecordingSession
+from app.ui_scene import SceneView, SimSnapshot
+from hands.spec import HandSpec
+
+NO_CHECKPOINT = "(none found)"
+OUTCOMES = ("unmarked", "success", "failure")
+
+
+@dataclass
+class UIContext:
+    """What the GUI shows and drives besides the loop."""
+
+    spec: HandSpec
+    backend: str
+    model: object  # mujoco.MjModel for the 3D view
+    qpos_idx: np.ndarray
+    session: RecordingSession
+    checkpoints: dict[str, list[Path]] = field(default_factory=dict)  # CRP mode -> candidates
+    rerun_url: str | None = None
+    telemetry: object | None = None
+    retrain: object | None = None  # app.retrain.RetrainManager
+    ik: object | None = None  # hands.retarget.FingertipIK
+    palm_body: int | None = None
+    site_ids: np.ndarray | None = None
+    wrist_target: tuple[np.ndarray, np.ndarray] | None = None
+    view_hz: float = 30.0
+
+
+class SnapshotSink:
+    """Tick sink (loop thread): copies the sim state the view needs; the UI thread draws it."""
+
+    stage = "ui"
+
+    def __init__(self, hand, model, qpos_idx):
+        self.hand = hand
+        self.data = getattr(hand, "data", None)  # sim: the live MjData; real hands: state.q only
+        self.qpos0 = model.qpos0.copy()
+        self.mocap_pos = np.zeros((model.nmocap, 3))
+        self.mocap_quat = np.tile([1.0, 0, 0, 0], (model.nmocap, 1))
+        self.qpos_idx = qpos_idx
+        self.latest: SimSnapshot | None = None
+
+    def __call__(self, record: TickRecord) -> None:
+        if self.data is not None:
+            qpos, mpos, mquat = self.data.qpos.copy(), self.data.mocap_pos.copy(), self.data.mocap_quat.copy()
+        else:
+            qpos = self.qpos0.copy()
+            qpos[self.qpos_idx] = record.state.q
+            mpos, mquat = self.mocap_pos, self.mocap_quat
+        self.latest = SimSnapshot(
+            qpos, mpos, mquat, record.q_cmd, record.q_ref, record.mode in MODE_USES_CURRENT
+        )
+
+
+class StudioUI:
+    """Builds the GUI on `server` and keeps the view and the status up to date."""
+
+    def __init__(self, server, loop: ControlLoop, ctx: UIContext, snapshots: SnapshotSink):
+        self.server = server
+        self.loop = loop
+        self.ctx = ctx
+        self.spec = ctx.spec
+        self.snapshots = snapshots
+        self.controller: int | None = None
+        self._clients: dict[int, dict] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._dragging = False
+        self._retrain_offer: Path | None = None
+        self.view = SceneView(server, ctx.model, ctx.qpos_idx)
+        self._aim_camera()
+        self._build()
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        self._thread = threading.Thread(target=self._refresh, name="studio-ui", daemon=True)
+        self._thread.start()
+
+    def _aim_camera(self) -> None:
+        """Start the view close to the hand (the default camera sits metres away)."""
+        snap = self.snapshots.latest
+        if snap is None or not self.view.hand:
+            return
+        self.view._fk(snap, None)
+        center = self.view.data.xpos[self.view.hand].mean(axis=0)
+        self.server.initial_camera.look_at = tuple(center)
+        self.server.initial_camera.position = tuple(center + np.array([0.35, -0.35, 0.3]))
+
+    # --- control hand-over ----------------------------------------------------------------
+    def _controls(self, event) -> bool:
+        """True if the event comes from the client holding control."""
+        return event.client_id is not None and event.client_id == self.controller
+
+    def _on_connect(self, client) -> None:
+        with self._lock:
+            if self.controller is None:
+                self.controller = client.client_id
+        role = client.gui.add_markdown("", order=-100)
+        take = client.gui.add_button("Take control", order=-99)
+
+        @take.on_click
+        def _(event) -> None:
+            with self._lock:
+                previous, self.controller = self.controller, client.client_id
+            if previous != client.client_id:
+                self.loop.log_event(f"client {client.client_id} took control")
+            self._update_roles()
+
+        self._clients[client.client_id] = {"role": role, "take": take}
+        self._update_roles()
+
+    def _on_disconnect(self, client) -> None:
+        self._clients.pop(client.client_id, None)
+        with self._lock:
+            if self.controller == client.client_id:
+                self.controller = None
+        self._update_roles()
+
+    def _update_roles(self) -> None:
+        for cid, handles in list(self._clients.items()):
+            mine = cid == self.controller
+            handles["role"].content = (
+                "**You have control.**"
+                if mine
+                else f"**Read-only view** (client {self.controller} has control)"
+                if self.controller is not None
+                else "**Nobody has control.**"
+            )
+            handles["take"].visible = not mine
+
+    # --- building the panel --------------------------------------------------------------
+    def _build(self) -> None:
+        gui, spec = self.server.gui, self.spec
+        self.estop = gui.add_button("E-STOP", color="red", order=-98)
+        self.estop.on_click(self._on_estop)
+        self.status = gui.add_markdown("starting...", order=-97)
+        with gui.add_folder("Assist"):
+            self.assist = gui.add_dropdown("Assist", MODES, initial_value=RETARGETING)
+            self.assist.on_update(self._on_assist)
+            self.ckpt: dict[str, object] = {}
+            for mode in MODE_USES_CURRENT:
+                names = [str(p) for p in self.ctx.checkpoints.get(mode, [])]
+                dd = gui.add_dropdown(
+                    f"{mode} checkpoint", names or [NO_CHECKPOINT], disabled=not names, initial_value=None
+                )
+                dd.on_update(lambda e, m=mode: self._on_checkpoint(e, m))
+                self.ckpt[mode] = dd
+            reasons = [
+                f"*{m}: no checkpoint for {spec.name} found; the option is off.*"
+                for m in MODE_USES_CURRENT
+                if not self.ctx.checkpoints.get(m)
+            ]
+            self.assist_note = gui.add_markdown("\n\n".join(reasons))
+        with gui.add_folder("Recording"):
+            self.record = gui.add_button("Record", icon=None)
+            self.record.on_click(self._on_record)
+            self.outcome = gui.add_dropdown("Outcome", OUTCOMES, initial_value="unmarked")
+            self.outcome.on_update(self._revert_if_viewer(lambda: None, self.outcome, lambda: self._outcome))
+            self._outcome = "unmarked"
+            self.keep = gui.add_button("Keep", color="green", visible=False)
+            self.keep.on_click(lambda e: self._on_finish(e, True))
+            self.discard = gui.add_button("Discard", color="gray", visible=False)
+            self.discard.on_click(lambda e: self._on_finish(e, False))
+            self.out_dir = gui.add_text("Output folder", initial_value=str(self.ctx.session.out_dir))
+            self.out_dir.on_update(self._on_out_dir)
+            self.episodes = gui.add_markdown("Episodes kept: 0")
+        with gui.add_folder("Retrain", expand_by_default=False):
+            self.retrain = gui.add_button("Retrain", disabled=self.ctx.retrain is None)
+            self.retrain.on_click(self._on_retrain)
+            self.retrain_bar = gui.add_progress_bar(0.0, visible=False)
+            self.retrain_md = gui.add_markdown("Trains on this session's kept episodes in the background.")
+            self.retrain_use = gui.add_button("Use new checkpoint", visible=False)
+            self.retrain_use.on_click(self._on_use_retrained)
+        with gui.add_folder("Joints"):
+            q0 = self.loop.q_cmd
+            self.grasp = gui.add_slider("grasp", 0.0, 1.0, 0.01, 0.0)
+            self.grasp.on_update(self._on_grasp)
+            self.sliders = []
+            for finger, idx in spec.fingers:
+                with gui.add_folder(finger):
+                    for j in idx:
+                        s = gui.add_slider(
+                            spec.joint_names[j],
+                            float(spec.lower[j]),
+                            float(spec.upper[j]),
+                            0.01,
+                            float(q0[j]),
+                        )
+                        s.on_update(lambda e, j=j: self._on_slider(e, j))
+                        self.sliders.append((j, s))
+        if self.ctx.telemetry is not None or self.ctx.rerun_url:
+            link = f"[Open the Rerun viewer]({self.ctx.rerun_url})" if self.ctx.rerun_url else "Rerun: on"
+            gui.add_markdown(link)
+        self._build_targets()
+
+    def _build_targets(self) -> None:
+        self.tips = []
+        snap = self.snapshots.latest
+        if self.ctx.ik is not None and self.ctx.site_ids is not None and snap is not None:
+            self.view._fk(snap, snap.q_cmd)
+            for i, sid in enumerate(self.ctx.site_ids):
+                tc = self.server.scene.add_transform_controls(
+                    f"/targets/tip{i}",
+                    scale=0.03,
+                    disable_rotations=True,
+                    position=self.view.data.site_xpos[sid].copy(),
+                    depth_test=False,
+                )
+                tc.on_update(lambda e, i=i: self._on_tip(e, i))
+                tc.on_drag_start(lambda e: setattr(self, "_dragging", True))
+                tc.on_drag_end(lambda e: setattr(self, "_dragging", False))
+                self.tips.append(tc)
+        self.wrist_gizmo = None
+        if self.ctx.wrist_target is not None:
+            pos, quat = self.ctx.wrist_target
+            self.wrist_gizmo = self.server.scene.add_transform_controls(
+                "/targets/wrist", scale=0.08, position=pos, wxyz=quat, depth_test=False
+            )
+            self._wrist_pose = (np.asarray(pos), np.asarray(quat))
+            self.wrist_gizmo.on_update(self._on_wrist)
+
+    # --- callbacks (viser's thread pool): record the wish, nothing more ----------------------
+    def _warn(self, text: str) -> None:
+        self.loop.warn(text)
+
+    def _revert_if_viewer(self, apply, handle, value_fn):
+        def cb(event) -> None:
+            if event.client_id is None:
+                return
+            if not self._controls(event):
+                handle.value = value_fn()
+                return
+            self._outcome = handle.value
+            apply()
+
+        return cb
+
+    def _on_slider(self, event, j: int) -> None:
+        if event.client_id is None:
+            return
+        if not self._controls(event):
+            event.target.value = float(self.loop.q_cmd[j])
+            return
+        q = self.loop.q_cmd
+        q[j] = float(event.target.value)
+        self.loop.set_command(q, source="ui")
+
+    def _on_grasp(self, event) -> None:
+        if event.client_id is None:
+            return
+        if not self._controls(event):
+            event.target.value = self._grasp_value
+            return
+        g = float(event.target.value)
+        self._grasp_value = g
+        lo, hi = np.asarray(self.spec.open_pose), np.asarray(self.spec.closed_pose)
+        q = lo + g * (hi - lo)
+        self.loop.set_command(q, source="ui")
+        self._sync_sliders(q)
+
+    _grasp_value = 0.0
+
+    def _sync_sliders(self, q: np.ndarray) -> None:
+        for j, s in self.sliders:
+            if abs(s.value - q[j]) > 5e-3:
+                s.value = float(np.clip(round(float(q[j]), 2), s.min, s.max))
+
+    def _on_assist(self, event) -> None:
+        if event.client_id is None:
+            return
+        mode = event.target.value
+        if not self._controls(event):
+            event.target.value = self.loop.mode
+            return
+        try:
+            if mode not in self.loop.available_modes():
+                self._load(mode)
+            self.loop.set_mode(mode)
+        except Exception as exc:
+            self._warn(f"cannot switch to {mode!r}: {exc}")
+            event.target.value = self.loop.mode
+
+    def _load(self, mode: str) -> None:
+        dd = self.ckpt[mode]
+        if dd.disabled or dd.value == NO_CHECKPOINT:
+            raise RuntimeError(f"no checkpoint for {mode!r} ({self.spec.name})")
+        self.loop.set_assist(mode, load_crp_assist(Path(dd.value), mode, self.spec))
+
+    def _on_checkpoint(self, event, mode: str) -> None:
+        if event.client_id is None:
+            return
+        if not self._controls(event):
+            return
+        try:
+            self._load(mode)
+        except Exception as exc:
+            self._warn(f"checkpoint {event.target.value} for {mode!r} failed to load: {exc}")
+
+    def _on_estop(self, event) -> None:
+        if event.client_id is None:
+            return
+        engaged = self.loop.estop
+        if engaged and not self._controls(event):
+            return  # anyone may stop the hand; only the controller releases it
+        self.loop.set_estop(not engaged)
+        self.estop.label = "Release E-stop" if not engaged else "E-STOP"
+
+    def _on_record(self, event) -> None:
+        if not self._controls(event):
+            return
+        session = self.ctx.session
+        try:
+            if session.state == IDLE:
+                session.start()
+                self.record.label = "Stop"
+            elif session.state == RECORDING:
+                session.stop()
+                self.record.label = "Record"
+                self.record.disabled = True
+                self.keep.visible = self.discard.visible = True
+        except Exception as exc:
+            self._warn(f"recording: {exc}")
+
+    def _on_finish(self, event, keep: bool) -> None:
+        if not self._controls(event):
+            return
+        try:
+            outcome = self._outcome
+            success = None if outcome == "unmarked" else outcome == "success"
+            self.ctx.session.finish(keep, success)
+        except Exception as exc:
+            self._warn(f"recording: {exc}")
+        self.keep.visible = self.discard.visible = False
+        self.record.disabled = False
+
+    def _on_out_dir(self, event) -> None:
+        if event.client_id is None:
+            return
+        if not self._controls(event) or self.ctx.session.state != IDLE:
+            event.target.value = str(self.ctx.session.out_dir)
+            return
+        self.ctx.session.out_dir = Path(event.target.value)
+
+    def _on_tip(self, event, i: int) -> None:
+        if event.client_id is None or self.snapshots.latest is None:
+            return
+        snap = self.snapshots.latest
+        if not self._controls(event):
+            self.view._fk(snap, snap.q_cmd)
+            event.target.position = self.view.data.site_xpos[self.ctx.site_ids[i]].copy()
+            return
+        try:
+            q_now = self.loop.q_cmd
+            self.view._fk(snap, q_now)
+            d = self.view.data
+            world = d.site_xpos[self.ctx.site_ids].copy()
+            world[i] = np.asarray(event.target.position)
+            rot = d.xmat[self.ctx.palm_body].reshape(3, 3)
+            targets = (world - d.xpos[self.ctx.palm_body]) @ rot  # world -> palm frame
+            weights = np.zeros(len(world))
+            weights[i] = 1.0
+            q = self.ctx.ik.solve(targets, q_init=q_now, weights=weights)
+            self.loop.set_command(q, source="ui")
+            self._sync_sliders(q)
+        except Exception as exc:
+            self._warn(f"fingertip target: {exc}")
+
+    def _on_wrist(self, event) -> None:
+        if event.client_id is None:
+            return
+        if not self._controls(event):
+            event.target.position, event.target.wxyz = self._wrist_pose
+            return
+        try:
+            self.loop.set_wrist(event.target.position, event.target.wxyz)
+            self._wrist_pose = (np.asarray(event.target.position), np.asarray(event.target.wxyz))
+        except Exception as exc:
+            self._warn(f"wrist target: {exc}")
+
+    def _on_retrain(self, event) -> None:
+        if not self._controls(event) or self.ctx.retrain is None:
+            return
+        try:
+            self.ctx.retrain.start(list(self.ctx.session.kept))
+            self.retrain_bar.visible = True
+            self.retrain_use.visible = False
+        except Exception as exc:
+            self._warn(f"retrain: {exc}")
+
+    def _on_use_retrained(self, event) -> None:
+        if not self._controls(event) or self._retrain_offer is None:
+            return
+        path, mode = self._retrain_offer, self.ctx.retrain.mode
+        dd = self.ckpt[mode]
+        dd.options = tuple(o for o in dd.options if o != NO_CHECKPOINT) + (str(path),)
+        dd.disabled = False
+        dd.value = str(path)
+        try:
+            self._load(mode)
+            self.retrain_md.content = f"Loaded {path.name} for {mode}."
+        except Exception as exc:
+            self._warn(f"new checkpoint {path}: {exc}")
+
+    # --- the refresh thread -----------------------------------------------------------------
+    def _refresh(self) -> None:
+        period = 1.0 / self.ctx.view_hz
+        last_status = 0.0
+        while not self._stop.is_set():
+            t0 = time.perf_counter()
+            snap = self.snapshots.latest
+            try:
+                if snap is not None:
+                    self.view.update(snap)
+                if t0 - last_status > 0.25:
+                    last_status = t0
+                    self._update_status(snap)
+            except Exception as exc:  # the view must not die silently; the loop keeps running
+                self.loop.warn(f"UI refresh: {type(exc).__name__}: {exc}")
+                self._stop.wait(1.0)
+            self._stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+
+    def _update_status(self, snap) -> None:
+        loop, stats = self.loop, self.loop.stats
+        timings = " · ".join(f"{k} {v:.1f}" for k, v in stats.timings_ms.items())
+        dropped = getattr(self.ctx.telemetry, "dropped", 0)
+        warnings = "\n".join(f"- {w}" for w in list(loop.warnings)[-4:]) or "- none"
+        lines = [
+            f"**Backend:** {self.ctx.backend} · **Hand:** {self.spec.display_name}",
+            f"**Mode:** {loop.mode}{' · **E-STOP ENGAGED**' if loop.estop else ''}",
+            f"**Loop:** {stats.rate_hz:.1f} Hz (target {loop.cfg.hz:g}) · tick {stats.ticks}",
+            f"**Last tick (ms):** {timings}",
+            f"**Control:** client {self.controller}" + (f" · telemetry dropped {dropped}" if dropped else ""),
+            f"**Warnings:**\n{warnings}",
+        ]
+        if loop.error is not None:
+            lines.insert(0, f"**LOOP STOPPED: {loop.error}**")
+        self.status.content = "\n\n".join(lines)
+        if self.assist.value != loop.mode:  # e.g. a fallback after a model error
+            self.assist.value = loop.mode
+        session = self.ctx.session
+        rec = f" · recording {loop.stats.frames_recorded} frames" if session.state == RECORDING else ""
+        stopped = (
+            f" · take stopped ({session.frames} frames): keep or discard" if session.state == STOPPED else ""
+        )
+        self.episodes.content = (
+            f"Episodes kept: {len(session.kept)} · discarded: {session.discarded}{rec}{stopped}"
+        )
+        q_cmd = loop.q_cmd
+        if loop.last_record is not None and not self._dragging:
+            self._sync_sliders(q_cmd)
+            if snap is not None and self.tips:
+                self.view._fk(snap, q_cmd)
+                for i, tc in enumerate(self.tips):
+                    tc.position = self.view.data.site_xpos[self.ctx.site_ids[i]].copy()
+        self._update_retrain()
+
+    def _update_retrain(self) -> None:
+        job = self.ctx.retrain
+        if job is None:
+            return
+        self.retrain.disabled = job.running or not self.ctx.session.kept
+        if job.running or job.finished:
+            self.retrain_bar.value = 100.0 * job.progress
+            self.retrain_md.content = job.message
+        if job.finished and job.checkpoint is not None and self._retrain_offer != job.checkpoint:
+            self._retrain_offer = job.checkpoint
+            self.retrain_use.visible = True
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)

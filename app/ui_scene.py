@@ -1,0 +1,147 @@
+"""The studio's 3D view: MuJoCo geoms -> trimesh meshes in viser, once; then body poses in batches.
+
+Three copies of the hand are drawn: the simulated one (solid, with the
+scene's objects), a translucent ghost at the operator's command `q_cmd` and
+a second ghost at the target sent (the CRP) while a CRP mode runs. Poses
+come from forward kinematics on a private `MjData` filled from a snapshot of
+the loop's state, so the UI thread never touches the simulation's data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import trimesh
+
+GT = mujoco.mjtGeom
+GHOST_CMD_RGB = (80, 160, 255)
+GHOST_CRP_RGB = (255, 140, 40)
+
+
+@dataclass(frozen=True)
+class SimSnapshot:
+    """What the loop copies each tick for the view (cheap: a few small arrays).
+
+    qpos (nq,), mocap_pos (nmocap, 3), mocap_quat (nmocap, 4): the sim state;
+    q_cmd, q_ref (n,) rad: operator command and target sent; crp_active: a CRP mode ran.
+    """
+
+    qpos: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    q_cmd: np.ndarray
+    q_ref: np.ndarray
+    crp_active: bool
+
+
+def geom_mesh(model: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
+    """Geom `g` as a mesh in its own frame, or None for types not drawn (planes, height fields)."""
+    t, size = model.geom_type[g], model.geom_size[g]
+    if t == GT.mjGEOM_BOX:
+        return trimesh.creation.box(extents=2 * size)
+    if t == GT.mjGEOM_SPHERE:
+        return trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    if t == GT.mjGEOM_CAPSULE:
+        return trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[12, 12])
+    if t == GT.mjGEOM_CYLINDER:
+        return trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=16)
+    if t == GT.mjGEOM_ELLIPSOID:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        mesh.apply_scale(size)
+        return mesh
+    if t == GT.mjGEOM_MESH:
+        mid = model.geom_dataid[g]
+        v0, nv = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
+        f0, nf = model.mesh_faceadr[mid], model.mesh_facenum[mid]
+        return trimesh.Trimesh(model.mesh_vert[v0 : v0 + nv].copy(), model.mesh_face[f0 : f0 + nf].copy())
+    return None
+
+
+def hand_bodies(model: mujoco.MjModel, qpos_idx: np.ndarray) -> set[int]:
+    """Bodies of the tree that carries the hand's joints (shares their root body)."""
+    joint_of_qpos = {int(model.jnt_qposadr[j]): j for j in range(model.njnt)}
+    roots = {int(model.body_rootid[model.jnt_bodyid[joint_of_qpos[int(a)]]]) for a in qpos_idx}
+    return {b for b in range(1, model.nbody) if int(model.body_rootid[b]) in roots}
+
+
+class SceneView:
+    """Owns the viser scene nodes of the sim and its two ghosts.
+
+    model:    the sim's MjModel (read only);
+    qpos_idx: (n,) qpos addresses of the hand's joints in spec order.
+    """
+
+    def __init__(self, server, model: mujoco.MjModel, qpos_idx: np.ndarray):
+        self.server = server
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.qpos_idx = np.asarray(qpos_idx)
+        self.hand = sorted(hand_bodies(model, self.qpos_idx))
+        server.scene.add_grid("/ground", width=1.0, height=1.0, cell_size=0.05, position=(0.0, 0.0, 0.0))
+        self.frames = self._add_copy("/sim", range(1, model.nbody), opacity=None, rgb=None)
+        self.ghost_cmd = self._add_copy("/ghost_cmd", self.hand, opacity=0.25, rgb=GHOST_CMD_RGB)
+        self.ghost_crp = self._add_copy("/ghost_crp", self.hand, opacity=0.3, rgb=GHOST_CRP_RGB)
+        self.updates = 0
+
+    def _add_copy(self, root: str, bodies, opacity, rgb) -> dict[int, object]:
+        m = self.model
+        frames = {}
+        for b in bodies:
+            geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_rgba[g][3] > 0]
+            meshes = [(g, geom_mesh(m, g)) for g in geoms]
+            meshes = [(g, mesh) for g, mesh in meshes if mesh is not None]
+            if not meshes:
+                continue
+            name = m.body(b).name or f"body{b}"
+            frame = self.server.scene.add_frame(f"{root}/{name}", show_axes=False)
+            for g, mesh in meshes:
+                color = tuple(int(c) for c in (np.asarray(rgb) if rgb else 255 * m.geom_rgba[g][:3]))
+                alpha = float(m.geom_rgba[g][3])
+                self.server.scene.add_mesh_simple(
+                    f"{root}/{name}/g{g}",
+                    vertices=np.asarray(mesh.vertices, dtype=np.float32),
+                    faces=np.asarray(mesh.faces, dtype=np.uint32),
+                    color=color,
+                    opacity=opacity if opacity is not None else (alpha if alpha < 1 else None),
+                    position=m.geom_pos[g],
+                    wxyz=m.geom_quat[g],
+                    cast_shadow=opacity is None,
+                    receive_shadow=opacity is None,
+                )
+            frames[b] = frame
+        return frames
+
+    def _fk(self, snap: SimSnapshot, q: np.ndarray | None) -> None:
+        d = self.data
+        d.qpos[:] = snap.qpos
+        d.mocap_pos[:] = snap.mocap_pos
+        d.mocap_quat[:] = snap.mocap_quat
+        if q is not None:
+            d.qpos[self.qpos_idx] = q
+        mujoco.mj_kinematics(self.model, d)
+
+    def _place(self, frames: dict) -> None:
+        xpos, xquat = self.data.xpos, self.data.xquat
+        for b, frame in frames.items():
+            frame.position = xpos[b]
+            frame.wxyz = xquat[b]
+
+    def body_pose(self, snap: SimSnapshot, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """World pose of `body` in the snapshot (pos (3,), quat wxyz (4,))."""
+        self._fk(snap, None)
+        return self.data.xpos[body].copy(), self.data.xquat[body].copy()
+
+    def update(self, snap: SimSnapshot) -> None:
+        """Move every node to the snapshot's poses in one atomic batch."""
+        with self.server.atomic():
+            self._fk(snap, snap.q_cmd)
+            self._place(self.ghost_cmd)
+            self._fk(snap, snap.q_ref)
+            self._place(self.ghost_crp)
+            self._fk(snap, None)
+            self._place(self.frames)
+            for frame in self.ghost_crp.values():
+                frame.visible = snap.crp_active
+        self.updates += 1
