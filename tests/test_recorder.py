@@ -1,0 +1,228 @@
+"""app.recorder: queue + writer thread, atomic rename, crash recovery, errors that reach the caller."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.recorder import Frame, Recorder, RecorderError, recover
+from crp.episode import EpisodeMeta, EpisodeWriter, read_episode
+from hands.spec import get_hand
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _meta(**kw) -> EpisodeMeta:
+    return EpisodeMeta.for_hand(get_hand("leap"), task="grasp", object="apple", **kw)
+
+
+def _frame(i: int, n: int = 16, goal: bool = False) -> Frame:
+    v = np.full(n, float(i))
+    return Frame(
+        t=i / 30.0,
+        q=v,
+        dq=v + 1,
+        current=v * 10,
+        q_cmd=v + 2,
+        q_ref=v + 3,
+        wrist_pos=np.array([i, 0.0, 0.0]),
+        wrist_quat=np.array([1.0, 0, 0, 0]),
+        wrist_target_pos=np.array([0.0, i, 0.0]),
+        wrist_target_quat=np.array([0.0, 1, 0, 0]),
+        goal=np.full(9, float(i)) if goal else None,
+        sim={"fingertip_forces": np.full(4, 0.5 * i)},
+    )
+
+
+def test_records_frames_in_order_and_renames_on_stop(tmp_path):
+    with Recorder(tmp_path, flush_interval=0.05) as rec:
+        final = rec.start(_meta(seed=3), name="take")
+        assert final == tmp_path / "take.h5"
+        for i in range(100):
+            rec.add_frame(_frame(i, goal=True))
+        assert rec.stop(keep=True, metrics={"success": False, "time_s": 3.3}) == final
+        rec.wait()
+    ep = read_episode(final)
+    assert ep.n_frames == 100 and not (tmp_path / "take.h5.partial").exists()
+    np.testing.assert_array_equal(ep.qpos[:, 0], np.arange(100))
+    np.testing.assert_array_equal(ep.action[:, 5], np.arange(100) + 2)
+    np.testing.assert_array_equal(ep.q_ref[:, 5], np.arange(100) + 3)
+    np.testing.assert_array_equal(ep.wrist_target[7], [0, 7, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(ep.goal[:, 4], np.arange(100))
+    np.testing.assert_array_equal(ep.sim["fingertip_forces"][:, 0], 0.5 * np.arange(100))
+    assert ep.meta.metrics == {"success": False, "time_s": 3.3} and ep.meta.seed == 3
+
+
+def test_frame_copies_caller_buffers(tmp_path):
+    buf = np.zeros(16)
+    with Recorder(tmp_path) as rec:
+        path = rec.start(_meta())
+        for i in range(3):
+            buf[:] = i  # a control loop reusing one buffer must not corrupt earlier frames
+            f = _frame(i)
+            rec.add_frame(Frame(**{**f.__dict__, "q": buf}))
+        rec.stop()
+        rec.wait()
+    np.testing.assert_array_equal(read_episode(path).qpos[:, 0], [0, 1, 2])
+
+
+def test_discard_and_unique_names(tmp_path):
+    with Recorder(tmp_path) as rec:
+        a = rec.start(_meta(), name="same")
+        rec.add_frame(_frame(0))
+        assert rec.stop(keep=False) is None
+        rec.wait()
+        assert list(tmp_path.iterdir()) == []
+        a = rec.start(_meta(), name="same")
+        rec.add_frame(_frame(0))
+        rec.stop()
+        b = rec.start(_meta(), name="same")
+        rec.add_frame(_frame(1))
+        rec.stop()
+        rec.wait()
+    assert a.name == "same.h5" and b.name == "same-2.h5"
+    assert read_episode(b).qpos[0, 0] == 1
+
+
+def test_misuse_is_a_clear_error(tmp_path):
+    with Recorder(tmp_path) as rec:
+        with pytest.raises(RecorderError, match="not recording"):
+            rec.add_frame(_frame(0))
+        with pytest.raises(RecorderError, match="not recording"):
+            rec.stop()
+        rec.start(_meta(), name="x")
+        with pytest.raises(RecorderError, match="still recording"):
+            rec.start(_meta())
+        rec.stop(keep=False)
+
+
+def test_unwritable_folder_is_a_clear_error_and_caller_keeps_running(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the folder should be")
+    rec = Recorder(blocker / "sub")
+    with pytest.raises(RecorderError, match="cannot create recording folder"):
+        rec.start(_meta())
+    assert not rec.recording
+    rec.close()
+
+
+def test_disk_full_stops_recording_and_reports(tmp_path, monkeypatch):
+    seen = []
+    calls = {"n": 0}
+    real_append = EpisodeWriter.append
+
+    def failing_append(self, batch):
+        calls["n"] += 1
+        if calls["n"] >= 2:
+            raise OSError(28, "No space left on device")
+        real_append(self, batch)
+
+    monkeypatch.setattr(EpisodeWriter, "append", failing_append)
+    rec = Recorder(tmp_path, flush_interval=0.01, on_error=seen.append)
+    rec.start(_meta(), name="full")
+    rec.add_frame(_frame(0))
+    rec.wait()
+    rec.add_frame(_frame(1))
+    rec.wait()
+    assert isinstance(rec.error, RecorderError) and "No space left" in str(rec.error)
+    assert seen == [rec.error] and not rec.recording
+    with pytest.raises(RecorderError, match="full.h5.partial.*No space left"):
+        rec.add_frame(_frame(2))
+    with pytest.raises(RecorderError, match="No space left"):
+        rec.stop()
+    # the partial holds what was flushed before the failure; the next take works again
+    monkeypatch.setattr(EpisodeWriter, "append", real_append)
+    assert [p.name for p in recover(tmp_path)] == ["full.recovered.h5"]
+    assert read_episode(tmp_path / "full.recovered.h5").n_frames == 1
+    path = rec.start(_meta(), name="next")
+    rec.add_frame(_frame(5))
+    rec.stop()
+    rec.close()
+    assert rec.error is None and read_episode(path).qpos[0, 0] == 5
+
+
+def test_close_while_recording_leaves_recoverable_partial(tmp_path):
+    rec = Recorder(tmp_path)
+    rec.start(_meta(), name="open")
+    for i in range(10):
+        rec.add_frame(_frame(i))
+    with pytest.warns(UserWarning, match="left as a partial"):
+        rec.close()
+    assert (tmp_path / "open.h5.partial").exists()
+    (out,) = recover(tmp_path)
+    ep = read_episode(out)
+    assert ep.n_frames == 10 and ep.meta.recovered
+
+
+WRITER = textwrap.dedent(
+    """
+    import sys, time
+    import numpy as np
+    sys.path.insert(0, {root!r})
+    from app.recorder import Frame, Recorder
+    from crp.episode import EpisodeMeta
+    from hands.spec import get_hand
+
+    out = sys.argv[1]
+    rec = Recorder(out, flush_interval=0.05)
+    meta = EpisodeMeta.for_hand(get_hand("leap"), task="t")
+    def frame(i):
+        v = np.full(16, float(i))
+        return Frame(t=i / 30, q=v, dq=v, current=v, q_cmd=v, q_ref=v, wrist_pos=v[:3],
+                     wrist_quat=np.array([1.0, 0, 0, 0]), wrist_target_pos=v[:3],
+                     wrist_target_quat=np.array([1.0, 0, 0, 0]))
+    for k in range(2):
+        rec.start(meta, name=f"done{{k}}")
+        for i in range(50):
+            rec.add_frame(frame(i))
+        rec.stop(keep=True)
+    rec.wait()
+    rec.start(meta, name="crashed")
+    i = 0
+    while True:
+        rec.add_frame(frame(i))
+        i += 1
+        if i == 60:
+            print("recording", flush=True)
+        time.sleep(0.002)
+    """
+)
+
+
+def test_sigkill_mid_episode_keeps_earlier_and_recovers_partial(tmp_path):
+    script = tmp_path / "writer.py"
+    script.write_text(WRITER.format(root=str(ROOT)))
+    out = tmp_path / "rec"
+    proc = subprocess.Popen([sys.executable, str(script), str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "recording"
+        time.sleep(0.4)  # several flushes of the crashed take
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+    for k in range(2):
+        ep = read_episode(out / f"done{k}.h5")
+        assert ep.n_frames == 50
+        np.testing.assert_array_equal(ep.qpos[:, 0], np.arange(50))
+    assert (out / "crashed.h5.partial").exists()
+    (rescued,) = recover(out)
+    assert rescued.name == "crashed.recovered.h5"
+    ep = read_episode(rescued)
+    assert ep.meta.recovered and ep.n_frames >= 60
+    np.testing.assert_array_equal(ep.qpos[:, 3], np.arange(ep.n_frames))  # a clean prefix, in order
+
+
+def test_unreadable_partial_is_moved_aside(tmp_path):
+    (tmp_path / "bad.h5.partial").write_bytes(b"\x89HDF\r\n\x1a\n garbage after the signature")
+    with pytest.warns(UserWarning, match="bad.h5.partial: unreadable partial"):
+        (out,) = recover(tmp_path)
+    assert out.name == "bad.corrupt" and out.exists() and not (tmp_path / "bad.h5.partial").exists()

@@ -1,0 +1,262 @@
+"""The studio end to end in real headless Chromium (Playwright sync API).
+
+One studio (sim LEAP hand, Rerun served locally) and one browser are shared by
+the tests of this module; each test takes control back first. Screenshots for
+the README land in docs/img/.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.assist import CRP_CURRENT, RETARGETING, CRPAssist
+from app.studio import Config, Studio, StudioError, find_checkpoints
+from hands.spec import get_hand
+
+CHROMIUM = "/usr/bin/chromium"
+IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update"]
+ARGS.append("--no-first-run")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(cond, timeout=10.0, what="condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class OffsetPolicy:
+    """A CRP stand-in that squeezes 0.3 rad past the command (exercises the per-tick clamp)."""
+
+    layout = "teleop"
+
+    def reset(self):
+        pass
+
+    def __call__(self, state, q_cmd=None):
+        return q_cmd + 0.3
+
+
+def make_hand_and_scene():
+    try:
+        from scenes import make_scene
+
+        scene = make_scene("grasp", object="foam_cup")
+        return scene.hand, scene
+    except (ImportError, ModuleNotFoundError):  # scenes.grasp not in this tree yet: bare sim hand
+        from hands.sim import SimHand
+
+        return SimHand(get_hand("leap")), None
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    out = tmp_path_factory.mktemp("recordings")
+    cfg = Config(
+        rerun="serve",
+        http_port=free_port(),
+        rerun_web_port=free_port(),
+        rerun_grpc_port=free_port(),
+        out=out,
+        checkpoints=out / "none",
+    )
+    hand, scene = make_hand_and_scene()
+    st = Studio(cfg, hand=hand, scene=scene).start()
+    sent: list = []
+    st.loop.sinks.append(lambda rec: sent.append((rec.q_ref.copy(), rec.mode)))
+    st.sent = sent
+    yield st
+    st.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is absent (install Debian's chromium: make browser)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, studio):
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.goto(studio.url)
+    page.wait_for_selector("text=index_pip", timeout=30000)
+    return page
+
+
+@pytest.fixture(scope="module")
+def page(browser, studio):
+    p = open_page(browser, studio)
+    wait_until(lambda: studio.ui.controller is not None, what="first client gets control")
+    return p
+
+
+def take_control(page, studio):
+    btn = page.get_by_role("button", name="Take control")
+    if btn.count() and btn.first.is_visible():
+        btn.first.click()
+    wait_until(lambda: page.get_by_text("You have control.").count() > 0, what="control")
+
+
+def set_number(page, label: str, value: float) -> None:
+    """Type into the number box of the slider labelled `label` and commit it."""
+    box = page.locator(
+        f"xpath=//label[normalize-space(string(.))='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+    )
+    box.first.fill(f"{value}")
+    box.first.press("Enter")
+
+
+def joint(name):
+    return get_hand("leap").joint_index(name)
+
+
+@pytest.mark.browser
+def test_slider_moves_the_sim_joint_target(page, studio):
+    take_control(page, studio)
+    j = joint("index_pip")
+    set_number(page, "index_pip", 1.2)
+    wait_until(lambda: abs(studio.loop.q_cmd[j] - 1.2) < 1e-6, what="command from slider")
+    # the target actually sent to the sim reaches the command (clamped per tick on the way)
+    wait_until(lambda: abs(studio.loop.q_sent[j] - 1.2) < 1e-6, what="sim target")
+    wait_until(lambda: studio.hand.read().q[j] > 0.5, what="sim joint moving")
+
+
+@pytest.mark.browser
+def test_mode_switch_during_motion_has_no_jump(page, studio):
+    take_control(page, studio)
+    studio.loop.set_assist(CRP_CURRENT, CRPAssist(OffsetPolicy(), CRP_CURRENT))
+    start = len(studio.sent)
+    set_number(page, "grasp", 1.0)  # a large motion: ~10 ticks of per-tick-limited travel
+    select = page.locator(
+        "xpath=//label[normalize-space(string(.))='Assist']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//select"
+    )
+    select.select_option(CRP_CURRENT)
+    wait_until(lambda: studio.loop.mode == CRP_CURRENT, what="CRP mode")
+    set_number(page, "grasp", 0.2)
+    time.sleep(0.2)
+    select.select_option(RETARGETING)
+    wait_until(lambda: studio.loop.mode == RETARGETING, what="back to retargeting")
+    time.sleep(0.5)
+    rows = studio.sent[start:]
+    q = np.array([r[0] for r in rows])
+    modes = {r[1] for r in rows}
+    assert {CRP_CURRENT, RETARGETING} <= modes
+    assert np.abs(np.diff(q, axis=0)).max() <= studio.spec.max_step_rad + 1e-9
+    assert np.abs(np.diff(q, axis=0)).max() > 0.1  # it did move fast, right at the limit
+
+
+@pytest.mark.browser
+def test_record_keep_writes_a_valid_episode(page, studio):
+    from crp.episode import read_episode
+
+    take_control(page, studio)
+    page.get_by_role("button", name="Record").click()
+    wait_until(lambda: studio.session.state == "recording", what="recording")
+    set_number(page, "grasp", 0.6)
+    time.sleep(1.0)
+    page.get_by_role("button", name="Stop").click()
+    wait_until(lambda: studio.session.state == "stopped", what="stopped")
+    frames = studio.session.frames
+    assert frames >= 10
+    page.locator("select").filter(has_text="unmarked").select_option("success")
+    time.sleep(0.3)
+    page.get_by_role("button", name="Keep").click()
+    wait_until(lambda: studio.session.kept, what="kept")
+    studio.session.wait()
+    ep = read_episode(studio.session.kept[-1], hand="leap")
+    assert ep.n_frames == frames
+    assert ep.meta.success is True and ep.meta.assist_mode == RETARGETING
+    assert np.all(np.diff(ep.time) > 0)
+    np.testing.assert_allclose(ep.action[-1], studio.loop.q_cmd, atol=1e-9)
+    wait_until(lambda: studio.session.kept[-1].with_suffix(".rrd").exists(), what="episode .rrd")
+    wait_until(lambda: page.get_by_text("Episodes kept: 1").count() > 0, what="episode counter")
+
+
+@pytest.mark.browser
+def test_second_page_is_read_only_until_it_takes_control(browser, page, studio):
+    take_control(page, studio)
+    j = joint("middle_pip")
+    set_number(page, "middle_pip", 0.4)
+    wait_until(lambda: abs(studio.loop.q_cmd[j] - 0.4) < 1e-6, what="first page command")
+    other = open_page(browser, studio)
+    try:
+        assert other.get_by_text("Read-only view").count() > 0
+        set_number(other, "middle_pip", 1.5)
+        time.sleep(0.8)
+        assert abs(studio.loop.q_cmd[j] - 0.4) < 1e-6  # ignored...
+        box = other.locator(
+            "xpath=//label[normalize-space(string(.))='middle_pip']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+        )
+        wait_until(
+            lambda: abs(float(box.first.input_value()) - 0.4) < 1e-6, what="reverted slider"
+        )  # ...reverted
+        take_control(other, studio)
+        set_number(other, "middle_pip", 1.5)
+        wait_until(lambda: abs(studio.loop.q_cmd[j] - 1.5) < 1e-6, what="second page drives")
+        wait_until(lambda: page.get_by_text("Read-only view").count() > 0, what="first page read-only")
+    finally:
+        other.close()
+    take_control(page, studio)
+
+
+@pytest.mark.browser
+def test_screenshots_of_studio_and_rerun(browser, page, studio):
+    take_control(page, studio)
+    set_number(page, "grasp", 0.5)
+    time.sleep(1.5)
+    IMG.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(IMG / "studio.png"))
+    assert (IMG / "studio.png").stat().st_size > 10_000
+    url = studio.telemetry.url
+    assert url and "127.0.0.1" in url and "renderer=webgl" in url
+    rr_page = browser.new_page(viewport={"width": 1600, "height": 1000})
+    try:
+        rr_page.goto(url)
+        rr_page.wait_for_selector("canvas", timeout=30000)
+        time.sleep(8)  # wasm start-up and the first plots
+        rr_page.screenshot(path=str(IMG / "rerun.png"))
+    finally:
+        rr_page.close()
+    assert (IMG / "rerun.png").stat().st_size > 10_000
+
+
+def test_remote_host_needs_allow_remote():
+    with pytest.raises(StudioError, match="--allow-remote"):
+        Studio(Config(host="0.0.0.0", rerun="off"))
+
+
+def test_backend_must_match_hand():
+    with pytest.raises(StudioError, match="--backend dex3"):
+        Studio(Config(hand="leap", backend="dex3", rerun="off"))
+
+
+def test_checkpoints_are_found_by_hand_and_layout(tmp_path):
+    for name in ("leap_grasp_current.pt", "leap_grasp_no_current.pt", "dex3_wipe_current.pt"):
+        (tmp_path / name).write_bytes(b"")
+    found = find_checkpoints(tmp_path, get_hand("leap"))
+    assert [p.name for p in found["CRP w/ current"]] == ["leap_grasp_current.pt"]
+    assert [p.name for p in found["CRP w/o current"]] == ["leap_grasp_no_current.pt"]
+    assert find_checkpoints(tmp_path / "missing", get_hand("leap")) == {
+        "CRP w/o current": [],
+        "CRP w/ current": [],
+    }

@@ -1,0 +1,123 @@
+"""Rerun telemetry: saved recordings hold every joint's series (read back with Rerun's own reader)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from app.loop import TickRecord
+from app.telemetry import CausalSmoother, Telemetry, TelemetryConfig, TelemetryError, joint_paths
+from hands.base import HandState
+from hands.spec import get_hand
+
+
+def record(spec, tick, events=()):
+    n = spec.n_joints
+    cur = np.arange(n, dtype=float) + tick  # joint j at tick t carries j + t
+    state = HandState(tick / 30, np.full(n, 0.1), np.zeros(n), cur)
+    q = np.full(n, 0.2)
+    return TickRecord(
+        tick=tick,
+        wall=0.0,
+        state=state,
+        q_cmd=q,
+        intent=np.zeros(n),
+        q_ref=q + 0.05,
+        q_mode=q,
+        mode="Retargeting",
+        held="",
+        wrist_pos=None,
+        wrist_quat=None,
+        forces=np.ones(len(spec.fingers)),
+        timings={"physics": 1.0, "policy": 0.5},
+        events=tuple(events),
+    )
+
+
+def read_rows(path) -> dict[str, list]:
+    """entity path -> list of record batches, via Rerun's RrdReader."""
+    out: dict[str, list] = {}
+    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
+        out.setdefault(chunk.entity_path, []).append(chunk)
+    return out
+
+
+def scalar_values(chunks) -> np.ndarray:
+    vals = []
+    for c in chunks:
+        batch = c.to_record_batch()
+        name = next(n for n in batch.schema.names if n.endswith("Scalars:scalars"))
+        vals += [v[0] for v in batch.column(name).to_pylist()]
+    return np.array(vals)
+
+
+@pytest.mark.parametrize("hand", ["leap", "dex3"])
+def test_saved_rrd_has_current_of_every_joint(tmp_path, hand):
+    spec = get_hand(hand)
+    path = tmp_path / "run.rrd"
+    tel = Telemetry(spec, TelemetryConfig(mode="save", path=path))
+    for t in range(12):
+        tel.submit(record(spec, t, events=("mode: Retargeting -> CRP w/ current",) if t == 3 else ()))
+    tel.close()
+    rows = read_rows(path)
+    for j, (finger, joint) in enumerate(joint_paths(spec)):
+        raw = scalar_values(rows[f"/hand/{finger}/current/{joint}/raw"])
+        np.testing.assert_allclose(raw, j + np.arange(12))
+        assert f"/hand/{finger}/current/{joint}/smooth" in rows
+        assert f"/hand/{finger}/position/{joint}/crp" in rows
+    assert "/events" in rows and "/contact/" + spec.fingers[0][0] in rows
+    assert tel.dropped == 0
+
+
+def test_episode_rrd_kept_or_discarded(tmp_path):
+    spec = get_hand("leap")
+    tel = Telemetry(spec, TelemetryConfig(mode="off"))
+    tel.submit(record(spec, 0))  # off and no episode: nothing is queued
+    tel.begin_episode(tmp_path / "ep.rrd.partial")
+    for t in range(5):
+        tel.submit(record(spec, t))
+    tel.end_episode(keep=True, final=tmp_path / "ep.rrd")
+    tel.begin_episode(tmp_path / "gone.rrd.partial")
+    tel.submit(record(spec, 9))
+    tel.end_episode(keep=False)
+    tel.close()
+    assert not (tmp_path / "gone.rrd.partial").exists() and not (tmp_path / "ep.rrd.partial").exists()
+    rows = read_rows(tmp_path / "ep.rrd")
+    assert len(scalar_values(rows["/hand/index/current/index_pip/raw"])) == 5
+
+
+def test_full_queue_drops_and_counts_without_blocking(tmp_path):
+    spec = get_hand("leap")
+    tel = Telemetry(spec, TelemetryConfig(mode="save", path=tmp_path / "x.rrd", queue_size=4))
+    gate = threading.Event()
+    real_send = tel._send
+    tel._send = lambda batch: (gate.wait(5), real_send(batch))  # a stalled viewer connection
+    for t in range(50):
+        tel.submit(record(spec, t))
+    assert tel.dropped >= 50 - 4 - 4 * 4  # at most one worker batch in flight plus the queue
+    gate.set()
+    tel.close()
+
+
+def test_smoother_is_causal_median_then_mean():
+    sm = CausalSmoother(1, 3)
+    out = [sm(np.array([x]))[0] for x in [0.0, 0.0, 30.0, 0.0, 0.0]]
+    # the spike at step 2 is removed by the median: medians 0,0,0,0,0
+    assert out == [0.0, 0.0, 0.0, 0.0, 0.0]
+    sm = CausalSmoother(1, 2)
+    out = [sm(np.array([x]))[0] for x in [0.0, 2.0, 4.0]]
+    # medians over 2: 0, 1, 3; means over 2 of those: 0, 0.5, 2
+    assert out == [0.0, 0.5, 2.0]
+
+
+def test_bad_modes_are_clear_errors(tmp_path):
+    spec = get_hand("leap")
+    with pytest.raises(TelemetryError, match="unknown --rerun mode"):
+        Telemetry(spec, TelemetryConfig(mode="tv"))
+    with pytest.raises(TelemetryError, match="needs --rerun-path"):
+        Telemetry(spec, TelemetryConfig(mode="save"))
+    with pytest.raises(TelemetryError, match="must end in .rrd"):
+        Telemetry(spec, TelemetryConfig(mode="save", path=tmp_path / "x.txt"))
