@@ -224,13 +224,14 @@ class Studio:
     def _start_keypoints(self) -> None:
         if not self.cfg.keypoint_port:
             return
-        try:
-            from app.keypoint_server import KeypointServer
-        except ImportError as exc:
-            self.loop.warn(f"keypoint stream unavailable: {exc}")
-            return
-        self.keypoints = KeypointServer("127.0.0.1", self.cfg.keypoint_port, self.spec)
+        from app.keypoint_server import KeypointServer
+        from hands.retarget import KeypointRetargeter
+
+        # the scene model holds the hand's bodies under the same names as the bare hand model
+        retargeter = KeypointRetargeter(self.spec, self.model)
+        self.keypoints = KeypointServer(retargeter, "127.0.0.1", self.cfg.keypoint_port)
         self.keypoints.start()
+        print(f"keypoint stream: {self.keypoints.url} (see docs/keypoints.md)")
         self.loop.add_stream(self.keypoints)
 
     @property
