@@ -114,7 +114,7 @@ def _run_job(job: Job) -> dict:
         SCENES.setdefault(job.task, job.scene_target)
         key = (job.task, job.object)
         if key not in _WORKER["scenes"]:
-            kwargs = {"object_name": job.object} if job.object else {}
+            kwargs = {"object": job.object} if job.object else {}
             scene = make_scene(job.task, seed=job.seed, **kwargs)
             _WORKER["scenes"][key] = (scene, make_operator(job.operator, scene))
         scene, operator = _WORKER["scenes"][key]
@@ -163,9 +163,8 @@ def main(cfg: Config) -> int:
     done = [r for r in results if not r["error"]]
     flags = [bool(r["success"]) for r in done if r.get("success") is not None]
     rate = f"{100.0 * sum(flags) / len(flags):.1f} %" if flags else "n/a"
-    print(
-        f"collect: {len(done)} episodes in {cfg.out} ({sum(r['frames'] for r in done)} frames), success {rate}"
-    )
+    frames = sum(r["frames"] for r in done)
+    print(f"collect: {len(done)} episodes in {cfg.out} ({frames} frames), success {rate}")
     for r in failed[:10]:
         print(f"  failed: {r['task']} {r['object'] or ''} seed {r['seed']}: {r['error']}", file=sys.stderr)
     return 1 if failed else 0

@@ -32,7 +32,7 @@ def _sim_extras(scene: Scene) -> dict[str, np.ndarray]:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
             continue  # labels and other non-numeric entries have no place in an array file
-        if arr.dtype.kind == "f" and arr.size <= 64:
+        if arr.dtype.kind == "f" and 0 < arr.size <= 64:  # empty arrays have no HDF5 chunk shape
             extras[f"obs_{key}"] = arr
     return extras
 
