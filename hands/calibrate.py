@@ -15,6 +15,19 @@ current, times 1, q and q^2 of every joint of the finger, plus q, q^2 and a
 bias) is fit on the training trials and scored on held-out trials (split by
 trial, never by sample). Force is reported in grams-force, as in the paper.
 
+Before fitting, a running median of 3 samples per trial removes the current
+channel's single-sample communication spikes (`median_window`).
+
+Against the paper (Dex3 10.09 g / R^2 0.99, LEAP 17.75 g / 0.95): RMSE in
+grams scales with the force range. The paper's R^2 0.99 at 10 g implies a
+force spread (std) near 100 g; the sim's Dex3 sweep spans up to ~950 g
+(std ~260 g, from kp 1.5 and the 1.4 N*m limit), so `force_std_g` is in the
+report and a like-for-like figure is RMSE / std. Dex3's RMSE was once 49 g:
+two calibration-protocol errors, not physics: each finger's first trial
+started from the open pose, the only samples far from contact, where the
+quadratic features extrapolated by hundreds of grams on held-out trials; and
+single-sample spikes (0.3 N*m on Dex3's tau_est, ~300 g) went into the fit.
+
 Outputs in `--out`: `calibration.json` ({"hand", "rmse_g", "r2", "n_train",
 "n_test", "per_finger": {...}, ...}) and `calibration.png`
 (predicted vs measured force, matplotlib Agg).
@@ -28,6 +41,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+from scipy.ndimage import median_filter
 
 from hands.errors import CatStudioError
 from hands.models import build_hand_mjspec
@@ -37,6 +51,7 @@ from hands.spec import HandSpec, get_hand
 G = 9.80665  # m/s^2: N -> gram-force is 1000 / G
 PLATE_HALF = (0.012, 0.012, 0.005)  # m: small, so only the fingertip reaches it
 PLATE_SOLREF = (0.004, 1.0)  # s: a rigid plate (time constant ~2.4 physics steps)
+PRE_POSITION_TICKS = 15  # control ticks to reach the release pose before a finger's first trial
 RIDGE = 1e-6  # relative Tikhonov term: keeps near-collinear products well posed
 
 
@@ -51,6 +66,7 @@ class Config:
     test_fraction: float = 0.25  # share of trials held out for the report
     seed: int = 0
     noise: bool = True  # current noise and spikes on
+    median_window: int = 3  # running median over each trial's current (removes spikes); 1 = off
 
 
 @dataclass(frozen=True)
@@ -144,8 +160,17 @@ def run_sweep(hand: SimHand, rig: Rig, trials_per_finger: int, rng: np.random.Ge
     trial = 0
     for f, (_, joints) in enumerate(spec.fingers):
         joints = np.asarray(joints)
+        back = open_.copy()
+        back[joints] = open_[joints] + (rig.contact_s[f] - 0.2 * rig.press_span) * (
+            closed[joints] - open_[joints]
+        )
+        back = spec.clip(back)
+        # start from the release pose (unrecorded), like every later trial: a first trial
+        # from the open pose would be the only one covering q far from contact, where the
+        # regressor then extrapolates
         hand.reset()
-        hand.step(5)
+        hand.command(back)
+        hand.step(PRE_POSITION_TICKS)
         for _ in range(trials_per_finger):
             # from short of contact to deep past it; offsets make q differ at equal force
             s = rig.contact_s[f] + rng.uniform(-0.15, 1.0) * rig.press_span
@@ -167,11 +192,7 @@ def run_sweep(hand: SimHand, rig: Rig, trials_per_finger: int, rng: np.random.Ge
                 rows_finger.append(f)
                 rows_trial.append(trial)
             # release before the next press, so every trial starts out of contact
-            back = open_.copy()
-            back[joints] = open_[joints] + (rig.contact_s[f] - 0.2 * rig.press_span) * (
-                closed[joints] - open_[joints]
-            )
-            hand.command(spec.clip(back))
+            hand.command(back)
             hand.step(4)
             trial += 1
     return {
@@ -181,6 +202,22 @@ def run_sweep(hand: SimHand, rig: Rig, trials_per_finger: int, rng: np.random.Ge
         "finger": np.asarray(rows_finger),
         "trial": np.asarray(rows_trial),
     }
+
+
+def despike(current: np.ndarray, trial: np.ndarray, size: int = 3) -> np.ndarray:
+    """Running median (N, n) of `size` samples over each trial's current, per joint.
+
+    Removes the channel's single-sample communication spikes, which carry no
+    force information (one spike on Dex3 reads like ~300 g); edges repeat the
+    nearest sample, and trials never mix.
+    """
+    if size <= 1:
+        return current.copy()
+    out = np.empty_like(current, dtype=np.float64)
+    for t in np.unique(trial):
+        rows = trial == t
+        out[rows] = median_filter(current[rows], size=(size, 1), mode="nearest")
+    return out
 
 
 def features(q: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -215,6 +252,8 @@ def calibrate(cfg: Config) -> tuple[dict, dict]:
     """Run the experiment; returns (report, arrays for plotting: y_test_g, pred_test_g, finger_test)."""
     if not 0.0 < cfg.test_fraction < 1.0:
         raise CatStudioError(f"test_fraction must be in (0, 1), got {cfg.test_fraction}")
+    if cfg.median_window < 1:
+        raise CatStudioError(f"median_window must be at least 1 (1 = off), got {cfg.median_window}")
     if cfg.trials_per_finger < 4:
         raise CatStudioError(f"trials_per_finger must be at least 4, got {cfg.trials_per_finger}")
     spec = get_hand(cfg.hand)
@@ -222,6 +261,7 @@ def calibrate(cfg: Config) -> tuple[dict, dict]:
     hand = SimHand(spec, mjspec=mjspec, seed=cfg.seed, noise=cfg.noise)
     rng = np.random.default_rng(cfg.seed)
     rec = run_sweep(hand, rig, cfg.trials_per_finger, rng)
+    current = despike(rec["current"], rec["trial"], cfg.median_window)
     force_g = rec["force_n"] * 1000.0 / G
     trials = np.unique(rec["trial"])
     test_trials = rng.choice(trials, size=max(1, int(round(cfg.test_fraction * len(trials)))), replace=False)
@@ -230,7 +270,7 @@ def calibrate(cfg: Config) -> tuple[dict, dict]:
     per_finger = {}
     for f, (finger, joints) in enumerate(spec.fingers):
         rows = rec["finger"] == f
-        x = features(rec["q"][rows][:, joints], rec["current"][rows][:, joints])
+        x = features(rec["q"][rows][:, joints], current[rows][:, joints])
         tr, te = ~is_test[rows], is_test[rows]
         if tr.sum() < x.shape[1] or te.sum() == 0:
             raise CatStudioError(
@@ -256,6 +296,8 @@ def calibrate(cfg: Config) -> tuple[dict, dict]:
         "n_train": int((~is_test).sum()),
         "n_test": int(is_test.sum()),
         "max_force_g": float(force_g.max()),
+        "force_std_g": float(force_g[is_test].std()),
+        "median_window": cfg.median_window,
         "current_unit": spec.current_unit,
         "noise": cfg.noise,
         "seed": cfg.seed,
