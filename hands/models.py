@@ -327,6 +327,17 @@ def _build_builtin(spec: HandSpec) -> mujoco.MjSpec:
         # the second link of a finger overlaps the palm edge at its joint
         for body in bodies[1:2]:
             mjspec.add_exclude(bodyname1=PALM_BODY, bodyname2=body.name)
+    add_servo_actuators(mjspec, spec)
+    balance_wrist(mjspec)
+    return mjspec
+
+
+def add_servo_actuators(mjspec: mujoco.MjSpec, spec: HandSpec) -> None:
+    """One position actuator per spec joint, in spec order, named like the joint.
+
+    The servo's position loop as seen at the joint: kp and kd from the spec,
+    targets limited to the joint range, effort clipped at the torque limit.
+    """
     for i, name in enumerate(spec.joint_names):
         act = mjspec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=spec.kp[i], kv=spec.kd[i])
@@ -334,8 +345,6 @@ def _build_builtin(spec: HandSpec) -> mujoco.MjSpec:
         act.ctrlrange = [spec.lower[i], spec.upper[i]]
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.forcerange = [-spec.torque_limit[i], spec.torque_limit[i]]
-    balance_wrist(mjspec)
-    return mjspec
 
 
 def build_hand_mjspec(spec: HandSpec, source: str = "builtin") -> mujoco.MjSpec:
