@@ -18,8 +18,9 @@ Unitree SDK2). Motor i is joint i of the spec (thumb_0 .. index_1).
 
 from __future__ import annotations
 
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -59,8 +60,17 @@ def float32_inside(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.nd
 class Dex3Hand(Hand):
     """`Hand` over Unitree's DDS topics for one Dex3-1."""
 
-    def __init__(self, spec: HandSpec | None = None, config: Dex3Config = Dex3Config()) -> None:
-        from cyclonedds.core import Qos
+    def __init__(
+        self,
+        spec: HandSpec | None = None,
+        config: Dex3Config | None = None,
+        *,
+        iface: str | None = None,
+        domain_id: int | None = None,
+    ) -> None:
+        """config None: `Dex3Config(side=spec.side)` (left without a spec); `iface` / `domain_id`
+        (when given) override the config's, so `Dex3Hand(spec, iface="eth0")` drives spec's side."""
+        from cyclonedds.core import Listener, Qos
         from cyclonedds.domain import DomainParticipant
         from cyclonedds.pub import DataWriter
         from cyclonedds.qos import Policy
@@ -68,6 +78,12 @@ class Dex3Hand(Hand):
         from cyclonedds.topic import Topic
         from cyclonedds.util import duration
 
+        if config is None:
+            config = Dex3Config(side=spec.side if spec is not None else "left")
+        if iface is not None:
+            config = replace(config, iface=iface)
+        if domain_id is not None:
+            config = replace(config, domain_id=domain_id)
         self.spec = spec if spec is not None else get_hand(f"dex3_{config.side}")
         if self.spec.name != f"dex3_{config.side}":
             raise SpecMismatchError(f"Dex3Hand: spec {self.spec.name} does not match side {config.side!r}")
@@ -94,11 +110,19 @@ class Dex3Hand(Hand):
         wqos = Qos(Policy.Reliability.Reliable(duration(milliseconds=10)), Policy.History.KeepLast(1))
         rqos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1))
         self._writer = DataWriter(self._dp, Topic(self._dp, t.cmd_topic(config.side), t.HandCmd_), qos=wqos)
-        self._reader = DataReader(
-            self._dp, Topic(self._dp, t.state_topic(config.side), t.HandState_), qos=rqos
-        )
         self._last: HandState | None = None
         self._last_rx = 0.0
+        # Samples are taken as they arrive (a DDS listener thread), so a state's age is measured
+        # from its arrival, not from when read() happened to look.
+        self._rx_lock = threading.Lock()
+        self._rx: tuple[object, float, int] | None = None  # newest HandState_, arrival, count
+        self._rx_error: SpecMismatchError | None = None
+        self._reader = DataReader(
+            self._dp,
+            Topic(self._dp, t.state_topic(config.side), t.HandState_),
+            qos=rqos,
+            listener=Listener(on_data_available=self._on_state),
+        )
         self._last_sent: np.ndarray | None = None
         deadline = time.monotonic() + config.connect_timeout_s
         while self._poll() is None:
@@ -110,26 +134,41 @@ class Dex3Hand(Hand):
                 )
             time.sleep(0.005)
 
-    def _poll(self) -> HandState | None:
-        """Take every waiting sample, keep the newest."""
-        samples = self._reader.take(N=16)
-        if samples:
-            msg = samples[-1]
+    def _on_state(self, reader) -> None:
+        """DDS listener thread: take every waiting sample, keep the newest with its arrival time."""
+        # InvalidSample entries (a writer went away) carry no data
+        samples = [x for x in reader.take(N=16) if hasattr(x, "motor_state")]
+        if not samples:
+            return
+        now = time.monotonic()
+        msg = samples[-1]
+        with self._rx_lock:
             if len(msg.motor_state) < t.N_MOTORS:
-                raise SpecMismatchError(
-                    f"Dex3 {self.config.side}: HandState_ has {len(msg.motor_state)} motor states, "
-                    f"expected {t.N_MOTORS}"
+                self._rx_error = SpecMismatchError(
+                    f"Dex3 {self.config.side}: HandState_ on {self._where} has {len(msg.motor_state)} "
+                    f"motor states, expected {t.N_MOTORS}"
                 )
+                return
+            count = len(samples) + (self._rx[2] if self._rx is not None else 0)
+            self._rx = (msg, now, count)
+
+    def _poll(self) -> HandState | None:
+        """The newest state received (None before the first)."""
+        with self._rx_lock:
+            rx, error = self._rx, self._rx_error
+        if error is not None:
+            raise error
+        if rx is not None and rx[1] != self._last_rx:
+            msg, arrival, count = rx
             ms = msg.motor_state[: t.N_MOTORS]
-            now = time.monotonic()
             self._last = HandState(
-                stamp=now,
+                stamp=arrival,
                 q=np.array([m.q for m in ms], dtype=np.float64),
                 dq=np.array([m.dq for m in ms], dtype=np.float64),
                 current=np.array([m.tau_est for m in ms], dtype=np.float64),
             )
-            self._last_rx = now
-            self.stats["states"] += len(samples)
+            self._last_rx = arrival
+            self.stats["states"] = count
         return self._last
 
     def _check_alive(self) -> None:

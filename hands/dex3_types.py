@@ -55,6 +55,8 @@ class MotorState_(idl.IdlStruct, typename="unitree_hg.msg.dds_.MotorState_"):
 class PressSensorState_(idl.IdlStruct, typename="unitree_hg.msg.dds_.PressSensorState_"):
     pressure: types.array[types.float32, 12] = field(default_factory=lambda: [0.0] * 12)
     temperature: types.array[types.float32, 12] = field(default_factory=lambda: [0.0] * 12)
+    lost: types.uint32 = 0
+    reserve: types.uint32 = 0
 
 
 @dataclass

@@ -21,16 +21,18 @@ LEAP API's extra 1.34 factor is not applied).
 Failures: timeouts and CRC errors are retried and counted in `stats`. A
 joint whose motor missed this tick keeps its previous value (flagged in
 `stale`, counted in stats['stale_joints']); a motor silent for longer than
-`lost_after_s` raises HandError naming it, after the last safe target has
-been written once more; from then on the hand is held: `command()` raises
-instead of writing and `read()` raises. `close()` turns torque off on every
-motor (idempotent) and raises HandError if one did not confirm.
+`lost_after_s` (and `lost_after_reads` reads in a row) raises HandError
+naming it, after the last safe target has been written once more; from
+then on the hand is held: `command()` raises instead of writing and
+`read()` raises. `close()` turns torque off on every motor (idempotent) and
+raises HandError if one did not confirm.
 """
 
 from __future__ import annotations
 
+import select
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -48,7 +50,10 @@ class LeapConfig:
         U2D2's USB latency timer at 1 ms (`echo 1 > /sys/bus/usb-serial/
         devices/ttyUSB0/latency_timer`); with the FTDI default of 16 ms use 20.
     tick_budget_ms: time one read() may spend retrying (None: 60 % of a period).
-    lost_after_s: a motor silent this long is declared lost (HandError).
+    lost_after_s / lost_after_reads: a motor is declared lost (HandError) when it has been
+        silent this long *and* missed this many consecutive read() calls, so a
+        pause of the studio itself (a stall, a debugger) is not mistaken for a
+        lost motor.
     settings: register values (None: spec.dynamixel).
     """
 
@@ -57,15 +62,22 @@ class LeapConfig:
     read_timeout_ms: float = 8.0
     tick_budget_ms: float | None = None
     lost_after_s: float = 0.25
-    setup_retries: int = 3
+    lost_after_reads: int = 3
+    setup_retries: int = 5
     settings: DynamixelSettings | None = None
 
 
 class LeapHand(Hand):
     """`Hand` over a real (or emulated) Dynamixel chain, motor id = joint index."""
 
-    def __init__(self, spec: HandSpec | None = None, config: LeapConfig = LeapConfig()) -> None:
+    def __init__(
+        self, spec: HandSpec | None = None, config: LeapConfig = LeapConfig(), *, port: str | None = None
+    ) -> None:
+        """`port` (when given) overrides `config.port`: `LeapHand(spec, port="/dev/ttyUSB0")`."""
         import dynamixel_sdk as sdk
+
+        if port is not None:
+            config = replace(config, port=port)
 
         self._sdk = sdk
         self.spec = spec if spec is not None else get_hand("leap")
@@ -107,6 +119,7 @@ class LeapHand(Hand):
         self._tick_hi = dxl.HOME_TICK + np.floor(self.spec.upper_array / dxl.RAD_PER_TICK + 1e-9).astype(int)
         self._raw = np.zeros((n, 3), dtype=np.int64)  # current, velocity, position per motor
         self._last_seen = np.zeros(n)
+        self._missed = np.zeros(n, dtype=int)  # consecutive read() calls without a reply, per motor
         self._last_packet = 0.0
         self._last_goal: np.ndarray | None = None  # ticks
         self._port = sdk.PortHandler(config.port)
@@ -208,8 +221,12 @@ class LeapHand(Hand):
                 self._port.is_using = False
                 continue
             self._port.setPacketTimeoutMillis(self.config.read_timeout_ms)
+            attempt_end = time.monotonic() + self.config.read_timeout_ms / 1e3
             wanted = set(todo)
             while wanted:
+                if not self._wait_readable(attempt_end - time.monotonic()):
+                    self.stats["timeouts"] += 1
+                    break
                 pkt, result = self._ph.rxPacket(self._port, False)
                 if result == sdk.COMM_RX_TIMEOUT:
                     self.stats["timeouts"] += 1
@@ -242,6 +259,23 @@ class LeapHand(Hand):
         self.stale[list(todo)] = True
         return len(todo) < len(self.ids)
 
+    def _wait_readable(self, timeout_s: float) -> bool:
+        """Sleep in select() until a byte arrives (False: none within `timeout_s`).
+
+        `PacketHandler.rxPacket` polls a non-blocking port in a busy loop; waiting
+        here first keeps that loop short, so the CPU (and, with an in-process
+        emulator, the GIL) stays free while the servos answer.
+        """
+        ser = getattr(self._port, "ser", None)
+        try:
+            if ser is None or ser.in_waiting:
+                return True
+            fd = ser.fileno()
+        except (AttributeError, OSError, ValueError):
+            return True  # not a POSIX serial port: let rxPacket poll
+        ready, _, _ = select.select([fd], [], [], max(0.0, timeout_s))
+        return bool(ready)
+
     def _check_alive(self) -> None:
         if self._held is not None:
             raise self._held
@@ -255,7 +289,13 @@ class LeapHand(Hand):
         self.stats["reads"] += 1
         self.stats["stale_joints"] += int(self.stale.sum())
         now = time.monotonic()
-        lost = [i for i in np.flatnonzero(self.stale) if now - self._last_seen[i] > self.config.lost_after_s]
+        self._missed = np.where(self.stale, self._missed + 1, 0)
+        lost = [
+            i
+            for i in np.flatnonzero(self.stale)
+            if now - self._last_seen[i] > self.config.lost_after_s
+            and self._missed[i] >= self.config.lost_after_reads
+        ]
         if lost:
             self._hold(lost)
         self._last_packet = now

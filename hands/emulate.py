@@ -1,0 +1,160 @@
+"""`cat-studio emulate leap|dex3`: a hardware emulator backed by SimHand physics, for users without a hand.
+
+- `cat-studio emulate leap` opens a virtual Dynamixel chain (16 XC330 on a
+  pseudo-terminal, `hands.dxl_emulator`) and prints the port to pass to
+  `cat-studio studio --backend leap --port <port>`. Faults can be injected
+  per reply (`--drop`, `--corrupt`, `--late` probabilities, `--late-ms`) and
+  motors taken off the bus (`--missing 4 9`).
+- `cat-studio emulate dex3 --side left` runs a Dex3-1 node
+  (`hands.dex3_emulator`) on DDS domain `--domain-id` over `--iface`
+  (loopback by default): `cat-studio studio --hand dex3 --backend dex3
+  --side left --iface lo`. `--drop` skips that share of state messages.
+
+It serves until Ctrl-C (or SIGTERM, or `--duration-s`), then prints one
+`summary: {...}` JSON line: the emulator's counters and, for LEAP, each
+motor's Torque Enable (0 everywhere after the studio closed cleanly).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+import tyro
+
+from hands.spec import get_hand
+
+
+@dataclass(frozen=True)
+class Config:
+    """Run a LEAP (Dynamixel) or Dex3 (DDS) hardware emulator backed by simulated physics."""
+
+    hand: Annotated[Literal["leap", "dex3"], tyro.conf.Positional]
+    """which hand to emulate"""
+    side: Literal["left", "right"] = "left"
+    """Dex3: which hand"""
+    iface: str = "lo"
+    """Dex3: network interface for DDS (lo: this machine only)"""
+    domain_id: int = 0
+    """Dex3: DDS domain (Unitree uses 0)"""
+    drop: float = 0.0
+    """probability that a reply (LEAP status packet / Dex3 state message) is not sent"""
+    corrupt: float = 0.0
+    """LEAP: probability that a status packet carries a wrong CRC"""
+    late: float = 0.0
+    """LEAP: probability that a status packet is sent --late-ms late"""
+    late_ms: float = 50.0
+    """LEAP: delay of a late status packet, ms"""
+    missing: tuple[int, ...] = ()
+    """LEAP: motor ids that never answer (e.g. --missing 4 9)"""
+    clock: Literal["wall", "sync_write"] = "wall"
+    """LEAP: physics paced by the wall clock, or one step per goal sync write"""
+    seed: int = 0
+    """seed of the fault injection and the current noise"""
+    duration_s: float | None = None
+    """stop after this many seconds (None: serve until Ctrl-C)"""
+
+
+def _check(cfg: Config) -> None:
+    rates = {"drop": cfg.drop, "corrupt": cfg.corrupt, "late": cfg.late}
+    for name, rate in rates.items():
+        if not 0.0 <= rate <= 1.0:
+            raise SystemExit(f"cat-studio emulate: --{name} {rate} is not a probability in [0, 1]")
+    if sum(rates.values()) > 1.0:
+        raise SystemExit(f"cat-studio emulate: --drop + --corrupt + --late = {sum(rates.values())} exceeds 1")
+    if cfg.hand == "dex3" and (cfg.corrupt or cfg.late or cfg.missing or cfg.clock != "wall"):
+        raise SystemExit("cat-studio emulate dex3: --corrupt, --late, --missing and --clock are LEAP options")
+    if cfg.late_ms < 0:
+        raise SystemExit(f"cat-studio emulate: --late-ms {cfg.late_ms} is negative")
+
+
+def _serve(emu, lines: list[str], duration_s: float | None) -> None:
+    """Start `emu`, print `lines`, block until a signal or the duration, then stop it."""
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        emu.start()
+        for line in lines:
+            print(line.format(emu=emu), flush=True)
+        stop.wait(duration_s)
+    finally:
+        emu.stop()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _leap(cfg: Config) -> dict:
+    from hands.dxl_emulator import DxlEmulator, FaultConfig
+    from hands.sim import SimHand
+
+    spec = get_hand("leap")
+    faults = FaultConfig(
+        drop=cfg.drop,
+        corrupt=cfg.corrupt,
+        late=cfg.late,
+        late_s=cfg.late_ms / 1e3,
+        missing=tuple(cfg.missing),
+        seed=cfg.seed,
+    )
+    try:
+        emu = DxlEmulator(spec, SimHand(spec, seed=cfg.seed), faults=faults, clock=cfg.clock)
+    except ValueError as exc:
+        raise SystemExit(f"cat-studio emulate leap: {exc}") from None
+    _serve(
+        emu,
+        [
+            f"LEAP emulator: {spec.n_joints} x XC330 (ids 0-{spec.n_joints - 1}), physics clock {cfg.clock}",
+            "port: {emu.port}",
+            "run: cat-studio studio --backend leap --port {emu.port}   (Ctrl-C here to stop)",
+        ],
+        cfg.duration_s,
+    )
+    return dict(emu.stats, torque_enable=[int(v) for v in emu.registers("torque_enable")])
+
+
+def _dex3(cfg: Config) -> dict:
+    from hands import dex3_types
+    from hands.dex3_emulator import Dex3Emulator
+    from hands.sim import SimHand
+
+    spec = get_hand(f"dex3_{cfg.side}")
+    emu = Dex3Emulator(
+        spec,
+        SimHand(spec, seed=cfg.seed),
+        domain_id=cfg.domain_id,
+        iface=cfg.iface,
+        drop=cfg.drop,
+        seed=cfg.seed,
+    )
+    _serve(
+        emu,
+        [
+            f"Dex3 emulator ({cfg.side}): state on {dex3_types.state_topic(cfg.side)}, commands on "
+            f"{dex3_types.cmd_topic(cfg.side)}, DDS domain {cfg.domain_id}, iface {cfg.iface}",
+            f"run: cat-studio studio --hand dex3 --backend dex3 --side {cfg.side} --iface {cfg.iface}"
+            "   (Ctrl-C here to stop)",
+        ],
+        cfg.duration_s,
+    )
+    summary = dict(emu.stats)
+    stop = emu.last_safe_stop
+    if stop is not None:
+        summary["last_safe_stop"] = [
+            {"mode": c.mode, "kp": c.kp, "kd": c.kd} for c in list(stop.motor_cmd)[: dex3_types.N_MOTORS]
+        ]
+    return summary
+
+
+def main(cfg: Config) -> int:
+    _check(cfg)
+    summary = _leap(cfg) if cfg.hand == "leap" else _dex3(cfg)
+    print("summary: " + json.dumps(summary, sort_keys=True), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(tyro.cli(Config)))
