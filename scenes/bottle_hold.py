@@ -131,7 +131,9 @@ class BottleHoldScene(HandObjectScene, Scene):
 
     # --- HandObjectScene hooks ------------------------------------------------------
     def _add_objects(self, mjspec) -> list[PlacedObject]:
-        return [add_object(mjspec, self.obj, BOTTLE, [0, 0, self.obj.half_height], physics_hz=self.physics_hz)]
+        return [
+            add_object(mjspec, self.obj, BOTTLE, [0, 0, self.obj.half_height], physics_hz=self.physics_hz)
+        ]
 
     def _place(self, rng: np.random.Generator) -> None:
         xy = rng.uniform(-0.01, 0.01, 2)
