@@ -1,8 +1,12 @@
 """Crash-safe demo recorder: the control loop hands frames over, a writer thread writes them.
 
 Why a thread and a queue: the control loop runs at 30 Hz and must never wait
-on disk. `add_frame` only copies a few small arrays and puts the frame on an
-unbounded queue (no I/O on the caller's thread); `stop` only enqueues the
+on disk. `add_frame` only appends the frame to the take's unbounded in-memory
+inbox (no I/O on the caller's thread, and no wake-up of the writer: waking a
+thread per frame invites the OS to preempt the control loop in favour of the
+writer on a busy machine); the writer wakes on its own once per flush interval,
+drains the inbox and writes the batch. Control messages (start, stop, barrier,
+close) go through a queue that does wake it. `stop` only enqueues the
 close-and-rename, so the operator never waits for a save.
 
 On disk an episode is `<name>.h5.partial` (schema: `crp.episode`) until the
@@ -25,6 +29,7 @@ import queue
 import threading
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -119,6 +124,7 @@ class _Take:
     final: Path
     meta: EpisodeMeta
     writer: EpisodeWriter | None = None
+    inbox: deque = field(default_factory=deque)  # frames handed over by the caller, not yet taken
     pending: list = field(default_factory=list)
     last_flush: float = 0.0
     failed: bool = False
@@ -146,6 +152,7 @@ class Recorder:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._error: RecorderError | None = None
         self._active: Path | None = None  # final path of the take in progress
+        self._inbox: deque | None = None  # the active take's frame inbox
         self._seq = 0
         self._reserved: set[Path] = set()
         self._closed = False
@@ -186,16 +193,21 @@ class Recorder:
         final = self._unique_path(name or self._default_name(meta))
         self._error = None
         self._active = final
-        self._queue.put(("start", _Take(partial=_partial_of(final), final=final, meta=meta.stamped())))
+        take = _Take(partial=_partial_of(final), final=final, meta=meta.stamped())
+        self._inbox = take.inbox
+        self._queue.put(("start", take))
         return final
 
     def add_frame(self, frame: Frame) -> None:
-        """Queue one frame (never touches the disk). Raises RecorderError if recording failed."""
+        """Hand one frame to the writer (never touches the disk, never wakes the writer).
+
+        Raises RecorderError if recording failed."""
         if self._error is not None:
             raise self._error
-        if self._active is None:
+        inbox = self._inbox  # read once: stop() may run on another thread
+        if inbox is None:
             raise RecorderError("add_frame() while not recording; call start() first")
-        self._queue.put(frame)
+        inbox.append(frame)  # deque.append is atomic: the writer drains from the other end
 
     def stop(self, keep: bool = True, metrics: dict | None = None) -> Path | None:
         """End the episode without waiting for the disk.
@@ -207,7 +219,7 @@ class Recorder:
         """
         if self._active is None:
             raise RecorderError("stop() while not recording")
-        final, self._active = self._active, None
+        final, self._active, self._inbox = self._active, None, None
         self._queue.put(("stop", keep, metrics))
         if not keep:
             self._reserved.discard(final)
@@ -228,9 +240,11 @@ class Recorder:
         if self._closed:
             return
         if self._active is not None:
-            warnings.warn(f"Recorder closed while recording {self._active.name}; left as a partial file")
+            warnings.warn(
+                f"Recorder closed while recording {self._active.name}; left as a partial file", stacklevel=2
+            )
             self._queue.put(("abandon",))
-            self._active = None
+            self._active, self._inbox = None, None
         self._closed = True
         self._queue.put(("close",))
         self._thread.join()
@@ -265,19 +279,14 @@ class Recorder:
         take: _Take | None = None
         while True:
             timeout = None
-            if take is not None and take.pending:
+            if take is not None and not take.failed:  # wake once per flush interval to drain the inbox
                 timeout = max(0.0, take.last_flush + self.flush_interval - time.monotonic())
             try:
                 msg = self._queue.get(timeout=timeout)
             except queue.Empty:
                 msg = None
             try:
-                if isinstance(msg, Frame):
-                    if take is not None and not take.failed:
-                        take.pending.append(msg)
-                        if time.monotonic() - take.last_flush >= self.flush_interval:
-                            self._write_pending(take)
-                elif msg is None:
+                if msg is None:
                     if take is not None and not take.failed:
                         self._write_pending(take)
                 elif msg[0] == "start":
@@ -306,6 +315,8 @@ class Recorder:
                 self._fail(take, exc)
 
     def _write_pending(self, take: _Take) -> None:
+        while take.inbox:
+            take.pending.append(take.inbox.popleft())
         if take.pending:
             batch, take.pending = take.pending, []
             take.writer.append(_columns(batch))
@@ -333,6 +344,7 @@ class Recorder:
         if take is not None:
             take.failed = True
             take.pending = []
+            take.inbox.clear()
             if take.writer is not None:
                 take.writer.abort()
         self._error = err
@@ -340,7 +352,7 @@ class Recorder:
             try:
                 self.on_error(err)
             except Exception as cb_exc:  # noqa: BLE001 - a broken callback must not kill the writer
-                warnings.warn(f"Recorder on_error callback raised {cb_exc!r}")
+                warnings.warn(f"Recorder on_error callback raised {cb_exc!r}", stacklevel=2)
 
 
 def _partial_of(final: Path) -> Path:
@@ -367,7 +379,9 @@ def recover(out_dir: str | Path) -> list[Path]:
             target = partial.with_name(f"{stem}.recovered.h5")
         except (EpisodeError, OSError) as exc:
             target = partial.with_name(f"{stem}.corrupt")
-            warnings.warn(f"{partial}: unreadable partial episode moved aside to {target.name}: {exc}")
+            warnings.warn(
+                f"{partial}: unreadable partial episode moved aside to {target.name}: {exc}", stacklevel=2
+            )
         os.replace(partial, target)
         out.append(target)
     return out

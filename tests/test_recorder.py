@@ -74,6 +74,22 @@ def test_frame_copies_caller_buffers(tmp_path):
     np.testing.assert_array_equal(read_episode(path).qpos[:, 0], [0, 1, 2])
 
 
+def test_back_to_back_takes_never_mix_frames(tmp_path):
+    # the next take starts before the writer has drained the previous one's frames
+    with Recorder(tmp_path, flush_interval=1.0) as rec:
+        paths = []
+        for k, count in enumerate((5, 40, 1)):
+            paths.append(rec.start(_meta(seed=k), name=f"take{k}"))
+            for i in range(count):
+                rec.add_frame(_frame(100 * k + i))
+            rec.stop(keep=True)
+        rec.wait()
+    for k, (path, count) in enumerate(zip(paths, (5, 40, 1))):
+        ep = read_episode(path)
+        assert ep.meta.seed == k
+        np.testing.assert_array_equal(ep.qpos[:, 0], 100 * k + np.arange(count))
+
+
 def test_discard_and_unique_names(tmp_path):
     with Recorder(tmp_path) as rec:
         a = rec.start(_meta(), name="same")
