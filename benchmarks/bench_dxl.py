@@ -1,0 +1,107 @@
+"""Real-driver bus speed against the emulators (pty Dynamixel chain, loopback DDS).
+
+dxl_cycles_per_s: one SYNC READ of 126..135 from 16 motors plus one SYNC WRITE of Goal Position,
+    through plain dynamixel-sdk (`GroupSyncRead.txRxPacket`, `GroupSyncWrite.txPacket`); goal >= 200.
+dxl_tick_ms_p50 / _p95: LeapHand.read() + LeapHand.command(), the studio's per-tick bus cost.
+dds_cycles_per_s: Dex3Hand.command() + Dex3Hand.read() pairs per second over CycloneDDS on loopback
+    (read returns the newest state the listener has; the emulator publishes at 30 Hz).
+The pty has no baud limit, so the Dynamixel figures are an upper bound for a real 4 Mbps bus.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+DXL_CYCLES = 400
+LEAP_TICKS = 300
+DDS_SECONDS = 2.0
+
+
+def _dxl_cycles(port: str) -> tuple[float, int]:
+    import dynamixel_sdk as sdk
+
+    from hands import dynamixel_protocol as dxl
+
+    ph = sdk.PacketHandler(2.0)
+    ph_port = sdk.PortHandler(port)
+    if not (ph_port.openPort() and ph_port.setBaudRate(4_000_000)):
+        raise RuntimeError(f"cannot open emulator port {port}")
+    try:
+        reader = sdk.GroupSyncRead(ph_port, ph, dxl.STATE_ADDR, dxl.STATE_LEN)
+        writer = sdk.GroupSyncWrite(ph_port, ph, dxl.XC330["goal_position"].address, 4)
+        for i in range(16):
+            reader.addParam(i)
+            writer.addParam(i, list(dxl.HOME_TICK.to_bytes(4, "little")))
+        failures = 0
+        t0 = time.perf_counter()
+        for _ in range(DXL_CYCLES):
+            failures += reader.txRxPacket() != sdk.COMM_SUCCESS
+            failures += writer.txPacket() != sdk.COMM_SUCCESS
+        return DXL_CYCLES / (time.perf_counter() - t0), failures
+    finally:
+        ph_port.closePort()
+
+
+def _leap_ticks(port: str) -> np.ndarray:
+    from hands.leap import LeapConfig, LeapHand
+    from hands.spec import get_hand
+
+    spec = get_hand("leap")
+    open_, closed = np.array(spec.open_pose), np.array(spec.closed_pose)
+    times = []
+    with LeapHand(spec, LeapConfig(port=port, setup_retries=8)) as hand:
+        for k in range(LEAP_TICKS):
+            s = 0.5 - 0.5 * np.cos(2 * np.pi * k / 90)
+            t0 = time.perf_counter()
+            hand.read()
+            hand.command(open_ + s * (closed - open_))
+            times.append(time.perf_counter() - t0)
+    return np.array(times) * 1e3
+
+
+def _dds_cycles() -> tuple[float, int]:
+    from hands.dex3 import Dex3Config, Dex3Hand
+    from hands.dex3_emulator import Dex3Emulator
+    from hands.spec import get_hand
+
+    spec = get_hand("dex3_left")
+    domain = 200 + os.getpid() % 30
+    with Dex3Emulator(spec, domain_id=domain, iface="lo") as emu:
+        with Dex3Hand(spec, Dex3Config(side="left", iface="lo", domain_id=domain)) as hand:
+            q = np.array(spec.open_pose)
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < DDS_SECONDS:
+                hand.command(q)
+                hand.read()
+                n += 1
+            rate = n / (time.perf_counter() - t0)
+        time.sleep(0.1)
+        return rate, emu.stats["cmds"]
+
+
+def run() -> dict:
+    from hands.dxl_emulator import DxlEmulator
+    from hands.spec import get_hand
+
+    spec = get_hand("leap")
+    with DxlEmulator(spec, clock="wall") as emu:
+        cycles, failures = _dxl_cycles(emu.port)
+        ticks = _leap_ticks(emu.port)
+    dds_rate, dds_taken = _dds_cycles()
+    return {
+        "dxl_cycles_per_s": round(cycles, 1),
+        "dxl_cycle_failures": int(failures),
+        "dxl_tick_ms_p50": round(float(np.median(ticks)), 3),
+        "dxl_tick_ms_p95": round(float(np.percentile(ticks, 95)), 3),
+        "dds_cycles_per_s": round(dds_rate, 1),
+        "dds_cmds_taken_by_emulator": int(dds_taken),
+        "dxl_meets_200_hz": bool(cycles >= 200),
+    }
+
+
+if __name__ == "__main__":
+    for key, value in run().items():
+        print(f"{key} = {value}")
