@@ -187,6 +187,7 @@ class DxlEmulator:
         self._threads: list[threading.Thread] = []
         self._late: list[tuple[float, int, bytes]] = []
         self._late_seq = 0
+        self._serving = False  # the bus thread is reading / handling host bytes
         self._master = self._slave = -1
         self.port = ""
         self._publish(self.model.read())
@@ -275,7 +276,8 @@ class DxlEmulator:
     def _physics(self) -> None:
         next_t = time.monotonic()
         while not self._stop.is_set():
-            self._check_watchdogs(time.monotonic())
+            if not self._bus_busy():
+                self._check_watchdogs(time.monotonic())
             self._advance()
             next_t += self.period
             delay = next_t - time.monotonic()
@@ -284,6 +286,21 @@ class DxlEmulator:
                 next_t = time.monotonic()
             elif delay > 0:
                 self._stop.wait(delay)
+
+    def _bus_busy(self) -> bool:
+        """Bytes from the host are waiting or being handled: the bus is not silent.
+
+        On a loaded machine this process may be descheduled while the driver keeps
+        writing; the pty then holds packets a real servo would already have seen,
+        so the watchdog must not trip on them.
+        """
+        if self._serving:
+            return True
+        try:
+            ready, _, _ = select.select([self._master], [], [], 0)
+        except (OSError, ValueError):
+            return False
+        return bool(ready)
 
     def _check_watchdogs(self, now: float) -> None:
         with self._lock:
@@ -309,9 +326,11 @@ class DxlEmulator:
                 self._send(heapq.heappop(self._late)[2])
             if not ready:
                 continue
+            self._serving = True
             try:
                 data = os.read(self._master, 4096)
             except OSError:
+                self._serving = False
                 return
             before = parser.crc_errors
             packets = parser.feed(data)
@@ -321,6 +340,7 @@ class DxlEmulator:
                 for pkt in packets:
                     self.stats["packets"] += 1
                     out += self._handle(pkt, now)
+            self._serving = False
             if out:
                 self._send(bytes(out))
 
@@ -358,7 +378,8 @@ class DxlEmulator:
     def _handle(self, pkt: dxl.Packet, now: float) -> bytes:
         inst, p = pkt.instruction, pkt.params
         targets = list(self.motors) if pkt.id == dxl.BROADCAST_ID else [pkt.id]
-        self._check_watchdogs(now)  # a long silence trips the watchdog before this packet lands
+        if self.clock == "sync_write":  # no physics thread watches the bus: check as this packet lands
+            self._check_watchdogs(now)
         for i in targets:
             if self._alive(i):
                 self.motors[i].last_rx = now

@@ -48,7 +48,11 @@ class LeapConfig:
 
     read_timeout_ms: wait for the replies of one sync read. 8 ms assumes the
         U2D2's USB latency timer at 1 ms (`echo 1 > /sys/bus/usb-serial/
-        devices/ttyUSB0/latency_timer`); with the FTDI default of 16 ms use 20.
+        devices/ttyUSB0/latency_timer`); with the FTDI default of 16 ms use 20
+        (and reply_gap_ms 20).
+    reply_gap_ms: once a reply has come, the next is expected within this (the
+        servos answer back to back); a longer gap means the missing ones are
+        asked again at once instead of waiting out read_timeout_ms.
     tick_budget_ms: time one read() may spend retrying (None: 60 % of a period).
     lost_after_s / lost_after_reads: a motor is declared lost (HandError) when it has been
         silent this long *and* missed this many consecutive read() calls, so a
@@ -60,6 +64,7 @@ class LeapConfig:
     port: str = "/dev/ttyUSB0"
     baudrate: int | None = None
     read_timeout_ms: float = 8.0
+    reply_gap_ms: float = 3.0
     tick_budget_ms: float | None = None
     lost_after_s: float = 0.25
     lost_after_reads: int = 3
@@ -223,8 +228,12 @@ class LeapHand(Hand):
             self._port.setPacketTimeoutMillis(self.config.read_timeout_ms)
             attempt_end = time.monotonic() + self.config.read_timeout_ms / 1e3
             wanted = set(todo)
+            got_one = False
             while wanted:
-                if not self._wait_readable(attempt_end - time.monotonic()):
+                wait = attempt_end - time.monotonic()
+                if got_one:
+                    wait = min(wait, self.config.reply_gap_ms / 1e3)
+                if not self._wait_readable(wait):
                     self.stats["timeouts"] += 1
                     break
                 pkt, result = self._ph.rxPacket(self._port, False)
@@ -253,6 +262,7 @@ class LeapHand(Hand):
                 )
                 wanted.discard(dxl_id)
                 todo.discard(dxl_id)
+                got_one = True
                 self._last_seen[dxl_id] = time.monotonic()
         self._port.is_using = False
         self.stale[:] = False
