@@ -86,7 +86,8 @@ def summarise(path: Path) -> dict:
 def _text(s: dict) -> str:
     rate = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
     lines = [
-        f"{s['path']}: {s['episodes']} episodes, {s['frames']} frames, {s['duration_s']:.1f} s, success {rate}",
+        f"{s['path']}: {s['episodes']} episodes, {s['frames']} frames, {s['duration_s']:.1f} s, "
+        f"success {rate}",
         "tasks: " + (", ".join(f"{k or '?'} {v}" for k, v in s["tasks"].items()) or "none"),
     ]
     for hand, per in s["current_range"].items():

@@ -361,10 +361,12 @@ def episode_arrays(ep: Episode, layout: str | Layout) -> tuple[np.ndarray, np.nd
 def _samples(parts: list, H: int, K: int, norm: Normalization, motion_eps: float | None, D, A, n) -> Samples:
     obs_l, act_l, cur_l, ep_l = [], [], [], []
     for idx, obs, act, cur in parts:
-        chunks = action_chunks(act, K)
-        keep = motion_mask(chunks, motion_eps) if motion_eps is not None else slice(None)
-        obs_l.append(norm.obs.normalize(history_windows(obs, H)[keep]).astype(np.float32))
-        act_l.append(norm.action.normalize(chunks[keep]).astype(np.float32))
+        # normalize per frame, then window: the same values, H (K) times less arithmetic
+        keep = motion_mask(action_chunks(act, K), motion_eps) if motion_eps is not None else slice(None)
+        obs_n = norm.obs.normalize(obs).astype(np.float32)
+        act_n = norm.action.normalize(act).astype(np.float32)
+        obs_l.append(history_windows(obs_n, H)[keep])
+        act_l.append(action_chunks(act_n, K)[keep])
         cur_l.append(norm.current.normalize(cur[keep]).astype(np.float32))
         ep_l.append(np.full(cur_l[-1].shape[0], idx, dtype=np.int64))
     if not parts:
@@ -401,7 +403,8 @@ def build_dataset(
     for ep in episodes[1:]:
         if ep.meta.hand != first.hand:
             raise HandMismatchError(
-                f"{ep.path}: attribute 'hand' is {ep.meta.hand!r}, but {episodes[0].path.name} is {first.hand!r}"
+                f"{ep.path}: attribute 'hand' is {ep.meta.hand!r}, "
+                f"but {episodes[0].path.name} is {first.hand!r}"
             )
     n = len(first.joint_names)
     D, A = lay.obs_dim(n), lay.act_dim(n)

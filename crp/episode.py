@@ -231,7 +231,8 @@ class EpisodeWriter:
             self._create(batch)
         if set(batch) != set(self._datasets):
             raise EpisodeError(
-                f"{self.path}: batch keys {sorted(batch)} differ from the first batch's {sorted(self._datasets)}"
+                f"{self.path}: batch keys {sorted(batch)} differ from "
+                f"the first batch's {sorted(self._datasets)}"
             )
         b = {int(np.shape(a)[0]) for a in batch.values()}
         if len(b) != 1:
@@ -285,14 +286,16 @@ def write_episode(path: str | Path, meta: EpisodeMeta, arrays: dict[str, np.ndar
     return writer.path
 
 
-def _attr(f: h5py.File, path: Path, key: str):
-    if key not in f.attrs:
+def _attr(f: h5py.File | dict, path: Path, key: str):
+    attrs = f if isinstance(f, dict) else f.attrs
+    if key not in attrs:
         raise MissingKeyError(f"{path}: missing attribute {key!r}")
-    value = f.attrs[key]
+    value = attrs[key]
     return value.decode() if isinstance(value, bytes) else value
 
 
 def _read_meta(f: h5py.File, path: Path) -> EpisodeMeta:
+    f = dict(f.attrs)  # one read of every attribute: h5py's per-key access is slow
     version = int(_attr(f, path, "schema_version"))
     if version > SCHEMA_VERSION:
         raise SchemaVersionError(
@@ -313,7 +316,7 @@ def _read_meta(f: h5py.File, path: Path) -> EpisodeMeta:
         software_version=str(_attr(f, path, "software_version")),
         created=str(_attr(f, path, "created")),
         schema_version=version,
-        recovered=bool(f.attrs.get("recovered", False)),
+        recovered=bool(f.get("recovered", False)),
         **kw,
     )
 
