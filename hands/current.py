@@ -23,12 +23,18 @@ from hands.spec import CurrentModel
 COULOMB_BAND = 0.02  # rad/s
 
 
+NOISE_BLOCK = 256  # samples of noise and spikes drawn per refill
+
+
 class CurrentSensor:
     """Seeded, deterministic current model for one hand.
 
     The same seed and the same (tau, dq) sequence give the same readings.
     With `noise=False` the Gaussian noise and the spikes are off; the
     friction terms and the quantization stay (they are not noise).
+    The noise and spikes are drawn NOISE_BLOCK samples at a time (one
+    Generator call per block instead of several per sample): the stream is
+    a function of the seed alone, whatever the calling pattern.
     """
 
     def __init__(self, params: CurrentModel, *, seed: int = 0, noise: bool = True) -> None:
@@ -38,23 +44,48 @@ class CurrentSensor:
         self._offset = np.asarray(params.offset, dtype=np.float64)
         self._viscous = np.asarray(params.viscous, dtype=np.float64)
         self._coulomb = np.asarray(params.coulomb, dtype=np.float64)
+        self._inv_lsb = 1.0 / params.lsb
         self.n = self._offset.size
+        self._buf = np.empty((0, self.n))
+        self._i = 0
+        self._tmp = np.empty(self.n)
         self.reset(seed)
 
     def reset(self, seed: int) -> None:
         """Restart the noise stream from `seed`."""
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
+        self._buf = np.empty((0, self.n))
+        self._i = 0
+
+    def _refill(self) -> None:
+        """Next block of (offset + noise + spikes) rows (NOISE_BLOCK, n)."""
+        p = self.params
+        block = np.broadcast_to(self._offset, (NOISE_BLOCK, self.n)).copy()
+        if self.noise:
+            block += p.noise_std * self._rng.standard_normal((NOISE_BLOCK, self.n))
+            hit = self._rng.random((NOISE_BLOCK, self.n)) < p.spike_prob
+            signs = self._rng.choice((-1.0, 1.0), size=(NOISE_BLOCK, self.n))
+            block += np.where(hit, p.spike_scale * signs, 0.0)
+        self._buf = block
+        self._i = 0
 
     def __call__(self, tau: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Current (n,) in current units from actuator effort tau (n,) N*m and velocity dq (n,) rad/s."""
-        p = self.params
-        i = tau * self._inv_k + self._offset
-        i += self._viscous * dq
-        i += self._coulomb * np.tanh(dq * (1.0 / COULOMB_BAND))
-        if self.noise:
-            i += p.noise_std * self._rng.standard_normal(self.n)
-            hit = self._rng.random(self.n) < p.spike_prob
-            if hit.any():
-                i[hit] += p.spike_scale * self._rng.choice((-1.0, 1.0), size=int(hit.sum()))
-        return np.round(i * (1.0 / p.lsb)) * p.lsb
+        if self._i >= len(self._buf):
+            self._refill()
+        row = self._buf[self._i]
+        self._i += 1
+        tmp = self._tmp
+        i = np.multiply(tau, self._inv_k)
+        i += row
+        np.multiply(self._viscous, dq, out=tmp)
+        i += tmp
+        np.multiply(dq, 1.0 / COULOMB_BAND, out=tmp)
+        np.tanh(tmp, out=tmp)
+        tmp *= self._coulomb
+        i += tmp
+        i *= self._inv_lsb
+        np.rint(i, out=i)
+        i *= self.params.lsb
+        return i

@@ -103,6 +103,12 @@ class SimHand(Hand):
         self._qpos_idx = m.jnt_qposadr[jids].copy()
         self._dof_idx = m.jnt_dofadr[jids].copy()
         self._act_idx = np.array([m.actuator(n).id for n in spec.joint_names])
+        # per-step reads go through slices (views, no fancy-index copies) where the layout allows
+        self._qpos_sel = _selector(self._qpos_idx)
+        self._dof_sel = _selector(self._dof_idx)
+        self._act_sel = _selector(self._act_idx)
+        self._lower = spec.lower_array
+        self._upper = spec.upper_array
         self._site_ids = np.array([m.site(s).id for s in spec.fingertip_sites])
         self._tip_bodies = m.site_bodyid[self._site_ids].copy()
         self._wrist_qadr = int(m.jnt_qposadr[m.joint(WRIST_JOINT).id])
@@ -119,16 +125,20 @@ class SimHand(Hand):
         d = self.data
         return HandState(
             stamp=float(d.time),
-            q=d.qpos[self._qpos_idx],  # fancy indexing copies
-            dq=d.qvel[self._dof_idx],
+            q=d.qpos[self._qpos_sel].copy(),
+            dq=d.qvel[self._dof_sel].copy(),
             current=self._current.copy(),
         )
 
     def command(self, q_ref: np.ndarray) -> np.ndarray:
         if self._closed:
             raise HandError(f"{self.spec.name}: command after close()")
-        q = self._checked_target(q_ref)
-        self.data.ctrl[self._act_idx] = q
+        q = np.asarray(q_ref, dtype=np.float64)
+        if q.shape != self._lower.shape or not np.isfinite(q).all():
+            q = self._checked_target(q_ref)  # raises, naming what is wrong
+        else:  # the same clip as Hand._checked_target, without rebuilding the limit arrays
+            q = np.minimum(np.maximum(q, self._lower), self._upper)
+        self.data.ctrl[self._act_sel] = q
         return q
 
     def close(self) -> None:
@@ -164,7 +174,7 @@ class SimHand(Hand):
 
     def _sample_current(self) -> None:
         d = self.data
-        self._current = self._sensor(d.actuator_force[self._act_idx], d.qvel[self._dof_idx])
+        self._current = self._sensor(d.actuator_force[self._act_sel], d.qvel[self._dof_sel])
 
     def reset(self, q: np.ndarray | None = None, seed: int | None = None) -> None:
         """Back to rest at joint pose q (n,) rad (default spec.open_pose), wrist at its target.
@@ -250,3 +260,11 @@ class SimHand(Hand):
     def joint_positions(self) -> np.ndarray:
         """(n,) rad, true joint positions (same as read().q, without building a HandState)."""
         return self.data.qpos[self._qpos_idx]
+
+
+def _selector(idx: np.ndarray) -> slice | np.ndarray:
+    """A slice for consecutive ascending indices (numpy then returns views), else the index array."""
+    idx = np.asarray(idx)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx

@@ -6,6 +6,7 @@ import pytest
 
 from hands import HANDS, get_hand
 from hands.calibrate import build_rig
+from hands.current import CurrentSensor
 from hands.errors import HandError, SpecMismatchError
 from hands.models import build_hand_mjspec
 from hands.sim import SimHand, check_model
@@ -183,3 +184,20 @@ def test_physics_rate_must_be_fast_and_a_multiple_of_control():
         SimHand(spec, physics_hz=300.0)
     with pytest.raises(ValueError, match="not a multiple"):
         SimHand(spec, physics_hz=610.0)
+
+
+def test_current_sensor_follows_effort_and_friction_and_quantizes():
+    spec = get_hand("leap")
+    p = spec.current
+    sensor = CurrentSensor(p, noise=False)
+    tau = np.asarray(spec.torque_limit)
+    still = sensor(tau, np.zeros(spec.n_joints))
+    expected = np.round(tau / np.asarray(p.k_tau) + np.asarray(p.offset))
+    assert np.array_equal(still, expected)  # mA, 1 mA LSB
+    moving = sensor(np.zeros(spec.n_joints), np.full(spec.n_joints, 1.0))  # 1 rad/s, past the Coulomb band
+    friction = np.asarray(p.offset) + np.asarray(p.viscous) + np.asarray(p.coulomb)
+    assert np.all(np.abs(moving - friction) <= 0.5 + 1e-9)
+    noisy = CurrentSensor(p, seed=5)
+    draws = np.array([noisy(np.zeros(spec.n_joints), np.zeros(spec.n_joints)) for _ in range(600)])
+    spread = (draws - np.round(np.asarray(p.offset))).std()
+    assert 0.5 * p.noise_std < spread  # noise on, spikes rare
