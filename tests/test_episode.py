@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
 from crp.episode import (
+    OPTIONAL,
+    REQUIRED,
     SCHEMA_VERSION,
     EpisodeError,
     EpisodeMeta,
@@ -180,3 +184,20 @@ def test_writer_rejects_wrong_width(tmp_path):
     arrays["observations/qpos"] = np.zeros((4, 7))
     with pytest.raises(EpisodeError, match=r"observations/qpos rows have shape \(7,\), expected \(16,\)"):
         write_episode(tmp_path / "bad.h5", _meta(), arrays)
+
+
+def test_recordings_readme_documents_the_written_layout(tmp_path):
+    """recordings/README.md lists exactly the datasets (with shapes) and attributes the writer produces."""
+    readme = (Path(__file__).resolve().parents[1] / "recordings" / "README.md").read_text()
+    rows = dict(re.findall(r"^\| `/([\w/]+)` \| (\([^)]*\))", readme, flags=re.M))
+    # "(T,)" for time, "(T, n)", "(T, 3)", ... for the rest
+    expected = {k: f"(T,{''.join(f' {d}' for d in v)})" for k, v in {**REQUIRED, **OPTIONAL}.items()}
+    assert {k: v for k, v in rows.items() if not k.startswith("sim")} == expected
+    attrs = set(re.findall(r"^\| `(\w+)` \| (?:int|str|float|bool) \|", readme, flags=re.M))
+    path = write_episode(tmp_path / "ep.h5", _meta(), _arrays(16, 3))
+    with h5py.File(path, "r") as f:
+        assert attrs == set(f.attrs)
+        written = set()
+        f.visititems(lambda name, obj: written.add(name) if isinstance(obj, h5py.Dataset) else None)
+    assert {k for k in written if not k.startswith("sim/")} == set(expected)
+    assert f"SCHEMA_VERSION = {SCHEMA_VERSION}" in readme
