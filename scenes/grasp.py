@@ -12,49 +12,160 @@ motions (free-space demos expose the model to actuation-only current).
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from scenes.base import Operator, Scene
 from scenes.objects import ObjectSpec, get_object
-from scenes.operators import Phase, PhaseOperator, TaskOperator, min_jerk
+from scenes.operators import (
+    ClosureController,
+    Phase,
+    PhaseOperator,
+    Synergy,
+    TaskOperator,
+    leap_wrap_synergy,
+    min_jerk,
+)
 from scenes.scene_utils import HandObjectScene, PlacedObject, add_object, pose9, quat_to_mat, yaw_quat
 
 G = 9.81
-# Top grasp geometry (LEAP wrap synergy, palm down): where the object's axis sits in the
-# wrist frame, and how far above the object's top the wrist is (the thumb must clear the table).
-TOP_OFFSET = (0.10, 0.02)  # m, wrist frame x (along the fingers), y (thumb side)
-TOP_WRIST_ABOVE = 0.052  # m, wrist above the object's top
-MIN_WRIST_Z = 0.14  # m, the swung-under thumb hangs ~0.125 m below the wrist
+# Top grasp geometry (LEAP, palm down): the thumb hangs straight under the palm at wrist
+# x ~ 0.035 m, y ~ 0.06 m and curls toward +x; index (y 0.045) and middle (y 0) curl toward -z
+# and come back toward the thumb. Their pinch region, in the wrist frame:
+GRASP_Y = 0.045  # m, wrist-frame y of the object's axis (between thumb and index planes)
+THUMB_FACE_X = 0.046  # m, wrist-frame x of the thumb's inner surface before closing
+THUMB_CLEAR = 0.006  # m, gap between the thumb and the object before closing
+PALM_GAP = 0.008  # m, gap between the palm (bottom at wrist z -0.013) and the object's top
+PALM_BOTTOM = 0.013  # m
+THUMB_REACH = 0.125  # m, the straight thumb's tip below the wrist (its skin)
+TABLE_CLEAR = 0.012  # m, thumb tip clearance over the table / pedestal top
+# The thumb hangs below the object's bottom for small objects: those stand on a narrow
+# pedestal (a post) so the thumb clears the table, as a person would pick them off a stand.
+PEDESTAL_RADIUS = 0.012  # m
+TOUCH_GRACE = 0.2  # s
+PINCH_Z = -0.055  # m, small objects sit at least this deep under the palm (where thumb meets index)
 
 
 def grip_target(obj: ObjectSpec) -> float:
     """N: the contact force a careful operator aims for on `obj` (below yield; enough for its weight)."""
-    hold = float(np.clip(1.5 * obj.mass * G / obj.friction, 0.5, 2.5))
+    hold = float(np.clip(2.0 * obj.mass * G / obj.friction, 0.8, 3.0))
     if obj.yield_force is not None:
-        return min(hold, 0.45 * obj.yield_force)
+        return min(hold, 0.5 * obj.yield_force)
     return hold
 
 
+def horizontal_radius(obj: ObjectSpec) -> float:
+    """m, half the object's extent along the grasp (thumb-to-fingers) axis."""
+    return 0.5 * obj.grasp_width
+
+
+def grasp_center(obj: ObjectSpec) -> np.ndarray:
+    """(3,) m: where the object's axis point at its centre height sits in the wrist frame."""
+    hh = obj.half_height
+    x = THUMB_FACE_X + THUMB_CLEAR + horizontal_radius(obj)
+    return np.array([x, GRASP_Y, min(-(PALM_BOTTOM + PALM_GAP + hh), PINCH_Z)])
+
+
+def pedestal_height(obj: ObjectSpec) -> float:
+    """m: height of the post the object stands on so the hanging thumb clears the table (0: none)."""
+    c = grasp_center(obj)
+    wrist_z_on_table = obj.half_height - c[2]  # object standing on the table
+    need = THUMB_REACH + TABLE_CLEAR
+    return float(max(0.0, need - wrist_z_on_table))
+
+
+def grasp_yaw(obj: ObjectSpec, obj_quat: np.ndarray, jitter: float) -> float:
+    """rad: wrist yaw for the grasp. Boxes and the ellipsoid are squeezed across their short axis."""
+    if obj.shape in ("box", "ellipsoid"):
+        q = np.asarray(obj_quat, dtype=np.float64)
+        obj_yaw = 2.0 * np.arctan2(q[3], q[0])  # upright objects turn about z only
+        axis = obj_yaw + np.pi / 2 if obj.size[0] >= obj.size[1] else obj_yaw
+        return float((axis + jitter + np.pi / 2) % np.pi - np.pi / 2)
+    return float(jitter)
+
+
 def top_grasp_wrist(obj_pos: np.ndarray, obj: ObjectSpec, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Wrist pose (pos (3,) m, quat wxyz) for a palm-down wrap of an upright object at obj_pos."""
+    """Wrist pose (pos (3,) m, quat wxyz) for a palm-down grasp of an upright object centred at obj_pos."""
     quat = yaw_quat(yaw)
-    r = quat_to_mat(quat)
-    off = r @ np.array([TOP_OFFSET[0], TOP_OFFSET[1], 0.0])
-    top = obj_pos[2] + obj.half_height
-    pos = np.array([obj_pos[0] - off[0], obj_pos[1] - off[1], max(top + TOP_WRIST_ABOVE, MIN_WRIST_Z)])
-    return pos, quat
+    off = quat_to_mat(quat) @ grasp_center(obj)
+    return np.asarray(obj_pos, dtype=np.float64) - off, quat
 
 
 def pick_phases(obj_name: str, obj: ObjectSpec, obj_pos: np.ndarray, yaw: float, lift: float) -> list[Phase]:
     """Approach from above, descend, close, lift by `lift` m (world)."""
     grasp, quat = top_grasp_wrist(obj_pos, obj, yaw)
-    above = grasp + [0, 0, 0.08]
+    # high enough that the hanging thumb passes over the object's top on the way in
+    clear = float(obj_pos[2]) + obj.half_height + THUMB_REACH + 0.03
+    above = np.array([grasp[0], grasp[1], max(grasp[2] + 0.08, clear)])
     return [
         Phase("approach", 1.2, above, quat, hand="pre"),
         Phase("descend", 1.0, grasp, quat, hand="pre"),
         Phase("close", 2.5, grasp, quat, hand="close", obj=obj_name, target=grip_target(obj)),
-        Phase("carry_lift", 1.2, grasp + [0, 0, lift], quat, hand="hold", obj=obj_name),
+        Phase("carry_lift", 1.5, grasp + [0, 0, lift], quat, hand="hold", obj=obj_name),
     ]
+
+
+class DigitSynergy(Synergy):
+    """A grasp shape with separate closures for the fingers and the thumb.
+
+    q(s) = clip(pre + s_f * fingers + s_t * thumb); a scalar s moves both alike.
+    `direction` (fingers + thumb) keeps `closure_of` meaningful for visual operators.
+    """
+
+    def __init__(self, base: Synergy, thumb_mask: np.ndarray):
+        d_thumb = np.where(thumb_mask, base.direction, 0.0)
+        super().__init__(base.pre, base.direction)
+        object.__setattr__(self, "d_thumb", d_thumb)
+        object.__setattr__(self, "d_fingers", base.direction - d_thumb)
+
+    def __call__(self, spec, s) -> np.ndarray:
+        s = np.broadcast_to(np.asarray(s, dtype=np.float64), (2,))
+        return spec.clip(self.pre + s[0] * self.d_fingers + s[1] * self.d_thumb)
+
+
+def digit_synergy(spec) -> DigitSynergy:
+    base = leap_wrap_synergy(spec)
+    thumb = np.array([n.startswith("thumb") for n in spec.joint_names])
+    return DigitSynergy(base, thumb)
+
+
+class DigitForceClosure(ClosureController):
+    """Demonstrator: regulate the fingers' and the thumb's contact force (privileged) separately.
+
+    Each side closes at close_rate until it touches the object, then holds a light touch
+    force until the other side touches too (so one side alone never shoves the object off
+    its support), then both regulate to the target: ds/dt = force_gain * (target - F) / target.
+    """
+
+    TOUCH = 0.25  # x target, force of a side waiting for the other one
+    cap = np.inf  # N, never aim above this (set below the yield force of fragile objects)
+
+    def start(self, obj: str, s0: float = 0.0, target: float = 1.0) -> None:
+        super().start(obj, s0)
+        self.s = np.zeros(2)
+        self.touched = np.zeros(2, bool)
+        self.target = target * self.p["force_scale"]
+        self.hold_ticks = 0
+
+    def settled(self) -> bool:
+        return self.hold_ticks >= int(0.3 / self.dt)
+
+    def update(self, scene, view: dict, dt: float) -> np.ndarray:
+        forces = np.array(scene.digit_forces(self.obj))  # privileged: N, fingers / thumb
+        target = min(self.target * (1.0 + self.tighten), self.cap)
+        self.touched |= forces > 0.1 * target
+        both = bool(self.touched.all())
+        goal = target if both else self.TOUCH * target
+        for i in range(2):
+            if not self.touched[i]:
+                self.s[i] += self.p["close_rate"] * dt
+            else:
+                err = (goal - forces[i]) / target
+                self.s[i] += float(np.clip(self.p["force_gain"] * err, -1.5, 0.6)) * dt
+        ok = both and bool(np.all(np.abs(forces - target) < 0.3 * target))
+        self.hold_ticks = self.hold_ticks + 1 if ok else 0
+        self.s = np.maximum(self.s, 0.0)
+        return self.s.copy()
 
 
 class GraspScene(HandObjectScene, Scene):
@@ -80,16 +191,33 @@ class GraspScene(HandObjectScene, Scene):
         self.bound = self.objects[object]
 
     def _add_objects(self, mjspec) -> list[PlacedObject]:
-        return [
-            add_object(
-                mjspec, self.obj, self.object_name, [0, 0, self.obj.half_height], physics_hz=self.physics_hz
+        self.pedestal_h = pedestal_height(self.obj)
+        if self.pedestal_h > 0:
+            mjspec.worldbody.add_geom(
+                name="pedestal",
+                type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                size=[PEDESTAL_RADIUS, self.pedestal_h / 2, 0],
+                pos=[0, 0, self.pedestal_h / 2],
+                rgba=[0.5, 0.5, 0.55, 1.0],
+                friction=[0.8, 0.005, 0.0001],
             )
-        ]
+        z = self.pedestal_h + self.obj.half_height
+        return [add_object(mjspec, self.obj, self.object_name, [0, 0, z], physics_hz=self.physics_hz)]
+
+    def _support_geoms(self) -> set[int]:
+        ids = {self.table_geom}
+        if self.pedestal_h > 0:
+            ids.add(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "pedestal"))
+        return ids
 
     def _place(self, rng: np.random.Generator) -> None:
         xy = rng.uniform(-0.02, 0.02, 2)
-        self.rest_z = self.obj.half_height + 0.0005
+        if self.pedestal_h > 0:
+            pid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "pedestal")
+            self.model.geom_pos[pid] = [xy[0], xy[1], self.pedestal_h / 2]
+        self.rest_z = self.pedestal_h + self.obj.half_height + 0.0005
         self.bound.set_pose(self.data, [xy[0], xy[1], self.rest_z], yaw_quat(rng.uniform(-np.pi, np.pi)))
+        self.touch_age = 1e9
         self.held = 0.0
         self.max_height = 0.0
         self.lifted_once = False
@@ -99,12 +227,26 @@ class GraspScene(HandObjectScene, Scene):
         self._check_finite()
         height = float(self.bound.pos(self.data)[2] - self.rest_z)
         self.max_height = max(self.max_height, height)
-        up = height >= 0.8 * self.lift_height and self.in_hand(self.object_name)
+        # hand contact flickers between ticks: count it as held when touched in the last TOUCH_GRACE s
+        self.touch_age = 0.0 if self.in_hand(self.object_name) else self.touch_age + self.hand.dt
+        touching = self.touch_age <= TOUCH_GRACE
+        up = height >= 0.8 * self.lift_height and touching and not self._supported()
         self.held = self.held + self.hand.dt if up else 0.0
         if up:
             self.lifted_once = True
-        if self.lifted_once and not self.in_hand(self.object_name) and height < 0.5 * self.lift_height:
+        if self.lifted_once and not touching and height < 0.5 * self.lift_height:
             self.dropped = True
+
+    def _supported(self) -> bool:
+        """Sim state: does the object touch the table or its pedestal?"""
+        support = self._support_geoms()
+        geoms = set(self.bound.geoms.tolist())
+        d = self.data
+        for i in range(d.ncon):
+            g1, g2 = (int(g) for g in d.contact.geom[i])
+            if (g1 in support and g2 in geoms) or (g2 in support and g1 in geoms):
+                return True
+        return False
 
     def _finished(self) -> bool:
         return self.held >= self.hold_time
@@ -135,8 +277,8 @@ class GraspOperator(PhaseOperator):
             return [Phase("carry_hold", 4.0, hand="hold", obj=scene.object_name)] if not self._held else None
         self._planned, self._held = True, False
         pos = np.asarray(view[f"{scene.object_name}_pos"])
-        yaw = float(self.rng.uniform(-0.15, 0.15))
-        lift = scene.lift_height * self.rng.uniform(1.1, 1.4)
+        yaw = grasp_yaw(scene.obj, view[f"{scene.object_name}_quat"], float(self.rng.uniform(-0.15, 0.15)))
+        lift = scene.lift_height * self.rng.uniform(1.5, 1.8)
         return pick_phases(scene.object_name, scene.obj, pos, yaw, lift)
 
     def setup(self, scene) -> None:
@@ -146,6 +288,15 @@ class GraspOperator(PhaseOperator):
 
 class GraspDemonstrator(GraspOperator):
     name = "demonstrator"
+
+    def make_synergy(self, scene) -> Synergy:
+        return digit_synergy(scene.hand.spec)
+
+    def setup(self, scene) -> None:
+        super().setup(scene)
+        self.closure = DigitForceClosure(self.synergy, self.p, self.dt)
+        if scene.obj.yield_force is not None:
+            self.closure.cap = 0.7 * scene.obj.yield_force
 
 
 class GraspNovice(GraspOperator):

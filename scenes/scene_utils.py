@@ -482,6 +482,26 @@ class HandObjectScene:
         """Privileged: N, largest hand contact force on object `name` at the end of the last tick."""
         return self._force[name]
 
+    def digit_forces(self, name: str) -> tuple[float, float]:
+        """Privileged: N, largest contact force on object `name` from the non-thumb fingers and the thumb.
+
+        Read from the current sim state (the end of the last tick). The thumb is the hand's
+        last finger in `spec.fingers`.
+        """
+        if not hasattr(self, "_digit_bodies"):
+            m = self.model
+            groups = []
+            for finger, _ in self.spec.fingers:
+                groups.append([b for b in range(m.nbody) if m.body(b).name.startswith(f"{finger}_link")])
+            fingers = np.array(sum(groups[:-1], []), int)
+            self._digit_bodies = (fingers, np.array(groups[-1], int))
+        bodies = self.objects[name].bodies
+        out = []
+        for group in self._digit_bodies:
+            f = contact_normal_forces(self.model, self.data, group, bodies)
+            out.append(float(f.max()) if f.size else 0.0)
+        return out[0], out[1]
+
     def in_hand(self, name: str, threshold: float = 0.02) -> bool:
         """Sim state: does the hand touch object `name` with more than `threshold` N?"""
         return self._force[name] > threshold
