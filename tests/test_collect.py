@@ -123,6 +123,14 @@ def test_paper_preset_plans_ten_objects_by_fifty_plus_fifty_free_space():
     assert all(j.scene_target == SCENES[j.task] for j in jobs)
 
 
+def test_command_line_flags_parse_into_the_config():
+    import tyro
+
+    cfg = tyro.cli(Config, args="--task board_wipe --episodes 3 --workers 2 --out D".split())
+    assert (cfg.task, cfg.episodes, cfg.workers, cfg.out) == ("board_wipe", 3, 2, Path("D"))
+    assert tyro.cli(Config, args=["--preset", "paper"]).preset == "paper"
+
+
 def test_other_presets_and_bad_arguments():
     assert Counter(j.task for j in plan_jobs(Config(preset="bottle"))) == {"bottle_hold": 100}
     assert Counter(j.task for j in plan_jobs(Config(preset="card"))) == {"card_pick": 150}
