@@ -21,8 +21,8 @@ from hands.calibrate import Config, calibrate
 from hands.sim import SimHand
 from hands.spec import get_hand
 
-TICKS = 150  # control periods per block (5 s of simulated time)
-BLOCKS = 7
+TICKS = 30  # control periods per block (1 s of simulated time)
+BLOCKS = 61  # short interleaved blocks: a load burst on the shared machine spoils few of them
 
 
 def _targets(spec, n: int) -> np.ndarray:
@@ -32,25 +32,39 @@ def _targets(spec, n: int) -> np.ndarray:
     return open_ + 0.8 * a[:, None] * (closed - open_)
 
 
+def _time_sim(hand: SimHand, targets: np.ndarray) -> float:
+    t0 = time.perf_counter()
+    for q in targets:
+        hand.command(q)
+        hand.step()
+        hand.read()
+    return time.perf_counter() - t0
+
+
+def _time_raw(model: mujoco.MjModel, data: mujoco.MjData, act, substeps: int, targets: np.ndarray) -> float:
+    t0 = time.perf_counter()
+    for q in targets:
+        data.ctrl[act] = q
+        mujoco.mj_step(model, data, nstep=substeps)
+    return time.perf_counter() - t0
+
+
 def overhead_ratio(name: str) -> dict:
     spec = get_hand(name)
     hand = SimHand(spec, seed=0)
     model, k, act = hand.model, hand.substeps, hand._act_idx
     raw = copy.copy(hand.data)
-    targets = _targets(spec, TICKS)
+    sweep = _targets(spec, 4 * TICKS)
     ratios, sim_rates, raw_rates = [], [], []
-    for _ in range(BLOCKS):
-        t0 = time.perf_counter()
-        for q in targets:
-            hand.command(q)
-            hand.step()
-            hand.read()
-        t_sim = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        for q in targets:
-            raw.ctrl[act] = q
-            mujoco.mj_step(model, raw, nstep=k)
-        t_raw = time.perf_counter() - t0
+    for b in range(BLOCKS):
+        targets = sweep[(b % 4) * TICKS : (b % 4 + 1) * TICKS]
+        # alternate which loop goes first, so warm caches favour neither
+        if b % 2:
+            t_raw = _time_raw(model, raw, act, k, targets)
+            t_sim = _time_sim(hand, targets)
+        else:
+            t_sim = _time_sim(hand, targets)
+            t_raw = _time_raw(model, raw, act, k, targets)
         ratios.append(t_raw / t_sim)
         sim_rates.append(TICKS / t_sim)
         raw_rates.append(TICKS / t_raw)

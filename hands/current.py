@@ -44,7 +44,11 @@ class CurrentSensor:
         self._offset = np.asarray(params.offset, dtype=np.float64)
         self._viscous = np.asarray(params.viscous, dtype=np.float64)
         self._coulomb = np.asarray(params.coulomb, dtype=np.float64)
-        self._inv_lsb = 1.0 / params.lsb
+        # everything is computed in LSB units, then scaled once
+        inv_lsb = 1.0 / params.lsb
+        self._k_lsb = self._inv_k * inv_lsb
+        self._viscous_lsb = self._viscous * inv_lsb
+        self._coulomb_lsb = self._coulomb * inv_lsb
         self.n = self._offset.size
         self._buf = np.empty((0, self.n))
         self._i = 0
@@ -67,7 +71,7 @@ class CurrentSensor:
             hit = self._rng.random((NOISE_BLOCK, self.n)) < p.spike_prob
             signs = self._rng.choice((-1.0, 1.0), size=(NOISE_BLOCK, self.n))
             block += np.where(hit, p.spike_scale * signs, 0.0)
-        self._buf = block
+        self._buf = block * (1.0 / p.lsb)
         self._i = 0
 
     def __call__(self, tau: np.ndarray, dq: np.ndarray) -> np.ndarray:
@@ -77,15 +81,14 @@ class CurrentSensor:
         row = self._buf[self._i]
         self._i += 1
         tmp = self._tmp
-        i = np.multiply(tau, self._inv_k)
+        i = np.multiply(tau, self._k_lsb)
         i += row
-        np.multiply(self._viscous, dq, out=tmp)
+        np.multiply(self._viscous_lsb, dq, out=tmp)
         i += tmp
         np.multiply(dq, 1.0 / COULOMB_BAND, out=tmp)
         np.tanh(tmp, out=tmp)
-        tmp *= self._coulomb
+        tmp *= self._coulomb_lsb
         i += tmp
-        i *= self._inv_lsb
         np.rint(i, out=i)
         i *= self.params.lsb
         return i

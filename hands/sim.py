@@ -21,6 +21,8 @@ fingers along +x) is documented in hands.models.
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -134,7 +136,9 @@ class SimHand(Hand):
         if self._closed:
             raise HandError(f"{self.spec.name}: command after close()")
         q = np.asarray(q_ref, dtype=np.float64)
-        if q.shape != self._lower.shape or not np.isfinite(q).all():
+        # a non-finite entry makes the sum non-finite (an overflowing sum of finite ones just takes
+        # the checked path, which clips it the same way)
+        if q.shape != self._lower.shape or not math.isfinite(q.sum()):
             q = self._checked_target(q_ref)  # raises, naming what is wrong
         else:  # the same clip as Hand._checked_target, without rebuilding the limit arrays
             q = np.minimum(np.maximum(q, self._lower), self._upper)
