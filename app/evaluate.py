@@ -15,6 +15,7 @@ scene and the operator, so any line of episodes.jsonl can be re-run alone.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 import time
@@ -51,9 +52,10 @@ class Sizes:
 
 SIZES: dict[str, Sizes] = {
     "full": Sizes(50, 50, 100, 100, 150, 15, 15, 12, 52, 10),
-    "smoke": Sizes(1, 2, 6, 6, 6, 2, 2, 1, 4, 1, epochs=3, calibration_trials=4),
+    # every experiment in minutes on two cores: small models, few demos, wide intervals
+    "smoke": Sizes(1, 2, 6, 6, 6, 2, 2, 1, 4, 1, epochs=3, model_scale="tiny", calibration_trials=12),
     # the test suite's size: every code path, minimal compute
-    "tiny": Sizes(1, 1, 2, 2, 2, 1, 1, 1, 1, 1, epochs=1, model_scale="tiny", calibration_trials=2),
+    "tiny": Sizes(1, 1, 2, 2, 2, 1, 1, 1, 1, 1, epochs=1, model_scale="tiny", calibration_trials=6),
 }
 
 EXPERIMENTS = ("calibration", "cup_stack", "board_wipe", "bottle_hold", "card_pick", "ablations")
@@ -87,7 +89,39 @@ class Config:
         return SIZES[self.size or ("smoke" if self.smoke else "full")]
 
 
-# --- what to build: datasets and models -------------------------------------------------------
+# --- what each experiment needs ---------------------------------------------------------------
+
+# experiment (CLI name) -> the report units (one table each) it produces
+UNITS: dict[str, tuple[str, ...]] = {
+    "calibration": ("calibration",),
+    "cup_stack": ("cup_stack",),
+    "board_wipe": ("board_wipe",),
+    "bottle_hold": ("bottle_hold",),
+    "card_pick": ("card_pick",),
+    "ablations": ("agg", "kl_teleop", "kl_policy", "horizon"),
+}
+# unit -> scenes it collects demos on or runs episodes in
+UNIT_SCENES: dict[str, tuple[str, ...]] = {
+    "calibration": (),
+    "cup_stack": ("cup_stack", "grasp", "free_space"),
+    "board_wipe": ("board_wipe",),
+    "bottle_hold": ("bottle_hold",),
+    "card_pick": ("card_pick",),
+    "agg": ("bottle_hold",),
+    "kl_teleop": ("grasp", "free_space"),
+    "kl_policy": ("bottle_hold",),
+    "horizon": ("grasp", "free_space"),
+}
+
+
+def expand_units(experiments: tuple[str, ...]) -> tuple[str, ...]:
+    """CLI experiment names (or unit names) -> report units, in order, without repeats."""
+    units: list[str] = []
+    for e in experiments:
+        for u in UNITS.get(e, (e,) if e in UNIT_SCENES else ()):
+            if u not in units:
+                units.append(u)
+    return tuple(units)
 
 
 @dataclass(frozen=True)
@@ -99,45 +133,47 @@ class ModelPlan:
     horizon: int = 10
 
 
+def unit_models(unit: str) -> list[ModelPlan]:
+    """The models one report unit evaluates."""
+    if unit in ("cup_stack", "board_wipe", "bottle_hold", "card_pick"):
+        prefix, data, kind = {
+            "cup_stack": ("grasp", "grasp", "teleop"),
+            "board_wipe": ("wipe", "wipe", "teleop"),
+            "bottle_hold": ("bottle", "bottle", "policy"),
+            "card_pick": ("card", "card", "policy"),
+        }[unit]
+        return [
+            ModelPlan(f"{prefix}_no_current", data, f"{kind}_no_current"),
+            ModelPlan(f"{prefix}_current", data, kind),
+        ]
+    if unit == "agg":
+        return [ModelPlan("bottle_current", "bottle", "policy")]
+    if unit in ("kl_teleop", "kl_policy"):
+        task, kind = ("grasp", "teleop") if unit == "kl_teleop" else ("bottle", "policy")
+        return [ModelPlan(kl_model(task, kl), task, kind, kl_weight=kl) for kl in KL_WEIGHTS]
+    if unit == "horizon":
+        return [ModelPlan(horizon_model(h), "grasp", "teleop", horizon=h) for h in HORIZONS]
+    return []
+
+
 def _models_for(experiments: tuple[str, ...]) -> list[ModelPlan]:
     want: dict[str, ModelPlan] = {}
-
-    def add(*plans: ModelPlan) -> None:
-        for p in plans:
+    for unit in expand_units(experiments):
+        for p in unit_models(unit):
             want.setdefault(p.name, p)
-
-    grasp = (
-        ModelPlan("grasp_current", "grasp", "teleop"),
-        ModelPlan("grasp_no_current", "grasp", "teleop_no_current"),
-    )
-    bottle = (
-        ModelPlan("bottle_current", "bottle", "policy"),
-        ModelPlan("bottle_no_current", "bottle", "policy_no_current"),
-    )
-    if "cup_stack" in experiments:
-        add(*grasp)
-    if "board_wipe" in experiments:
-        add(
-            ModelPlan("wipe_current", "wipe", "teleop"),
-            ModelPlan("wipe_no_current", "wipe", "teleop_no_current"),
-        )
-    if "bottle_hold" in experiments:
-        add(*bottle)
-    if "card_pick" in experiments:
-        add(
-            ModelPlan("card_current", "card", "policy"),
-            ModelPlan("card_no_current", "card", "policy_no_current"),
-        )
-    if "ablations" in experiments:
-        add(grasp[0], bottle[0])
-        for kl in KL_WEIGHTS:
-            if kl != 1e-5:
-                add(ModelPlan(f"grasp_current_kl{kl:g}", "grasp", "teleop", kl_weight=kl))
-                add(ModelPlan(f"bottle_current_kl{kl:g}", "bottle", "policy", kl_weight=kl))
-        for h in HORIZONS:
-            if h != 10:
-                add(ModelPlan(f"grasp_current_h{h}", "grasp", "teleop", horizon=h))
     return list(want.values())
+
+
+def scene_problem(name: str) -> str | None:
+    """None when scene `name` imports; else why not (the report shows it)."""
+    from scenes import SCENES, scene_class
+
+    try:
+        scene_class(name)
+    except Exception as exc:  # noqa: BLE001 - any import failure makes the experiment unavailable
+        where = SCENES.get(name, "not registered")
+        return f"scene {name!r} ({where}) does not import: {type(exc).__name__}: {exc}"
+    return None
 
 
 def kl_model(task: str, kl: float) -> str:
@@ -178,10 +214,19 @@ def _dataset_jobs(name: str, sizes: Sizes, seed: int):
     return jobs
 
 
-def build_datasets(cfg: Config, names: set[str], log) -> dict[str, Path]:
+MAX_DEMO_FAILURE = 0.1  # a dataset with more failed demos than this share is not used
+
+
+def build_datasets(cfg: Config, names: set[str], log) -> tuple[dict[str, Path], dict[str, str], list[str]]:
+    """Collect the missing demos of each dataset.
+
+    Returns (paths of usable datasets, {dataset: why it is not usable}, notes for the report).
+    A dataset is not usable when more than MAX_DEMO_FAILURE of its demos fail; fewer failures
+    are kept as a note (the demos that did not fail are used).
+    """
     from app.collect import collect
 
-    paths = {}
+    paths, problems, notes = {}, {}, []
     for name in sorted(names):
         folder = cfg.out / "data" / name
         jobs = _dataset_jobs(name, cfg.sizes, cfg.seed)
@@ -191,12 +236,24 @@ def build_datasets(cfg: Config, names: set[str], log) -> dict[str, Path]:
             results = collect(todo, folder, workers=cfg.workers, progress=cfg.progress)
             errors = [r for r in results if r.get("error")]
             if errors:
-                raise EvalError(
-                    f"dataset {name}: {len(errors)} of {len(todo)} demos failed; first: "
-                    f"{errors[0]['task']} seed {errors[0]['seed']}: {errors[0]['error']}"
+                first = errors[0]
+                msg = (
+                    f"dataset {name}: {len(errors)} of {len(jobs)} demos failed; first: "
+                    f"{first['task']} {first.get('object') or ''} seed {first['seed']}: {first['error']}"
+                )
+                log(msg)
+                if len(errors) > MAX_DEMO_FAILURE * len(jobs) or len(errors) == len(jobs):
+                    problems[name] = msg
+                    continue
+                notes.append(msg + " (the others are used)")
+            flags = [bool(r.get("success")) for r in results if not r.get("error")]
+            if flags:
+                notes.append(
+                    f"dataset {name}: demonstrator success {sum(flags)}/{len(flags)} in the demos collected "
+                    "this run (every demo is kept for training)"
                 )
         paths[name] = folder
-    return paths
+    return paths, problems, notes
 
 
 def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
@@ -224,21 +281,58 @@ def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
     )
 
 
-def build_models(cfg: Config, plans: list[ModelPlan], data: dict[str, Path], log) -> dict[str, Path]:
+def _train_one(args: tuple) -> tuple[str, str | None, str | None]:
+    """Train one model (in a worker); returns (name, best checkpoint, error)."""
     from crp.train import train
 
-    paths = {}
+    name, train_cfg = args
+    out = Path(train_cfg.out)
+    t0 = time.perf_counter()
+    try:
+        result = train(train_cfg)
+    except Exception as exc:  # noqa: BLE001 - the experiments using it are reported unavailable
+        return name, None, f"model {name}: training failed: {type(exc).__name__}: {exc}"
+    (out / "done").write_text(f"{time.perf_counter() - t0:.1f} s\n")
+    return name, str(result.best_path), None
+
+
+def build_models(
+    cfg: Config, plans: list[ModelPlan], data: dict[str, Path], log
+) -> tuple[dict[str, Path], dict[str, str]]:
+    """Train the models not yet done (`workers` at a time, one torch thread each when parallel).
+
+    Returns (checkpoints by model name, {model: why it could not be trained}).
+    """
+    paths, problems, todo = {}, {}, []
+    parallel = cfg.workers > 1
     for plan in plans:
+        if plan.dataset not in data:
+            problems[plan.name] = f"model {plan.name}: its dataset {plan.dataset!r} is not available"
+            continue
         out = cfg.out / "models" / plan.name
-        best = out / "best.pt"
-        if not (best.exists() and (out / "done").exists()):
-            log(f"model {plan.name}: training ({plan.layout}, kl {plan.kl_weight:g}, H {plan.horizon})")
-            t0 = time.perf_counter()
-            result = train(_train_config(cfg, plan, data[plan.dataset], out))
-            best = Path(result.best_path)
-            (out / "done").write_text(f"{time.perf_counter() - t0:.1f} s\n")
-        paths[plan.name] = best
-    return paths
+        if (out / "best.pt").exists() and (out / "done").exists():
+            paths[plan.name] = out / "best.pt"
+            continue
+        train_cfg = _train_config(cfg, plan, data[plan.dataset], out)
+        if parallel:
+            train_cfg = dataclasses.replace(train_cfg, threads=1, progress=False)
+        todo.append((plan, train_cfg))
+    if not todo:
+        return paths, problems
+    log(f"models: training {len(todo)} ({', '.join(p.name for p, _ in todo)})")
+    args = [(plan.name, tc) for plan, tc in todo]
+    if parallel:
+        with mp.get_context("spawn").Pool(min(cfg.workers, len(args))) as pool:
+            results = list(pool.imap_unordered(_train_one, args))
+    else:
+        results = [_train_one(a) for a in args]
+    for name, best, error in results:
+        if error:
+            problems[name] = error
+            log(error)
+        else:
+            paths[name] = Path(best)
+    return paths, problems
 
 
 # --- episodes -------------------------------------------------------------------------------
@@ -265,23 +359,31 @@ class EpisodeJob:
         return "/".join(parts + [f"seed={self.seed}"])
 
 
-def _seeds(cfg: Config, experiment: str, n: int) -> list[int]:
-    """Trial seeds: the same seeds for every condition of an experiment (paired comparison)."""
-    offset = {name: i * 100_000 for i, name in enumerate(EXPERIMENTS)}[experiment]
+def _seeds(cfg: Config, unit: str, n: int) -> list[int]:
+    """Trial seeds: the same seeds for every condition of a unit (paired comparison)."""
+    offset = {name: i * 100_000 for i, name in enumerate(UNIT_SCENES)}[unit]
     return [offset + cfg.seed * 1000 + i for i in range(n)]
 
 
+def unit_seeds(cfg: Config, unit: str) -> list[int]:
+    s = cfg.sizes
+    n = {
+        "cup_stack": s.cup_trials,
+        "board_wipe": s.wipe_trials,
+        "bottle_hold": s.bottle_trials,
+        "card_pick": s.card_trials,
+    }.get(unit, s.ablation_trials)
+    return [] if unit == "calibration" else _seeds(cfg, unit, n)
+
+
 def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, Path]) -> list[EpisodeJob]:
+    """Every episode of the given experiments or units (models: checkpoint path by model name)."""
     from app.paper_figures import MODES, OPERATORS
 
-    s = cfg.sizes
+    units = expand_units(experiments)
     jobs: list[EpisodeJob] = []
-    teleop = {
-        "cup_stack": ("grasp", s.cup_trials),
-        "board_wipe": ("wipe", s.wipe_trials),
-    }
-    for task, (prefix, n) in teleop.items():
-        if task not in experiments:
+    for task, prefix in (("cup_stack", "grasp"), ("board_wipe", "wipe")):
+        if task not in units:
             continue
         ckpt = {
             "Retargeting": None,
@@ -290,13 +392,13 @@ def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, P
         }
         for op in OPERATORS:
             for mode in MODES:
-                for seed in _seeds(cfg, task, n):
+                for seed in unit_seeds(cfg, task):
                     jobs.append(EpisodeJob(task, task, mode, seed, operator=op, checkpoint=ckpt[mode]))
     policies = {"w/o current": "no_current", "w/ current": "current"}
-    if "bottle_hold" in experiments:
+    if "bottle_hold" in units:
         for load in LOADS_G:
             for pol, suffix in policies.items():
-                for seed in _seeds(cfg, "bottle_hold", s.bottle_trials):
+                for seed in unit_seeds(cfg, "bottle_hold"):
                     jobs.append(
                         EpisodeJob(
                             "bottle_hold",
@@ -308,16 +410,15 @@ def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, P
                             labels=(("load_g", load),),
                         )
                     )
-    if "card_pick" in experiments:
+    if "card_pick" in units:
         for pol, suffix in policies.items():
-            for seed in _seeds(cfg, "card_pick", s.card_trials):
+            for seed in unit_seeds(cfg, "card_pick"):
                 jobs.append(
                     EpisodeJob("card_pick", "card_pick", pol, seed, checkpoint=str(models[f"card_{suffix}"]))
                 )
-    if "ablations" in experiments:
-        seeds = _seeds(cfg, "ablations", s.ablation_trials)
+    if "agg" in units:
         for m in AGG_M:
-            for seed in seeds:
+            for seed in unit_seeds(cfg, "agg"):
                 jobs.append(
                     EpisodeJob(
                         "agg",
@@ -330,8 +431,9 @@ def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, P
                         labels=(("M", m),),
                     )
                 )
-        for kl in KL_WEIGHTS:
-            for seed in seeds:
+    for kl in KL_WEIGHTS:
+        if "kl_teleop" in units:
+            for seed in unit_seeds(cfg, "kl_teleop"):
                 jobs.append(
                     EpisodeJob(
                         "kl_teleop",
@@ -340,10 +442,12 @@ def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, P
                         seed,
                         operator="skilled",
                         checkpoint=str(models[kl_model("grasp", kl)]),
-                        scene_kwargs=(("object_name", "foam_cup"),),
+                        scene_kwargs=(("object", "foam_cup"),),
                         labels=(("kl", kl),),
                     )
                 )
+        if "kl_policy" in units:
+            for seed in unit_seeds(cfg, "kl_policy"):
                 jobs.append(
                     EpisodeJob(
                         "kl_policy",
@@ -355,8 +459,9 @@ def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, P
                         labels=(("kl", kl),),
                     )
                 )
+    if "horizon" in units:
         for h in HORIZONS:
-            for seed in seeds:
+            for seed in unit_seeds(cfg, "horizon"):
                 jobs.append(
                     EpisodeJob(
                         "horizon",
@@ -365,7 +470,7 @@ def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, P
                         seed,
                         operator="skilled",
                         checkpoint=str(models[horizon_model(h)]),
-                        scene_kwargs=(("object_name", "foam_cup"),),
+                        scene_kwargs=(("object", "foam_cup"),),
                         labels=(("H", h),),
                     )
                 )
@@ -384,29 +489,38 @@ def _scene(task: str, kwargs: tuple):
     return _CACHE[key]
 
 
+def _policy(checkpoint: str, spec, M: int):
+    """A loaded CRPPolicy, cached per worker (run_episode resets it every episode)."""
+    from crp.policy import CRPPolicy
+
+    key = ("policy", checkpoint, spec.name, M)
+    if key not in _CACHE:
+        _CACHE[key] = CRPPolicy.load(checkpoint, hand_spec=spec, M=M)
+    return _CACHE[key]
+
+
 def run_job(job: EpisodeJob) -> dict:
     """Run one episode (in a worker); never raises: an error is part of the outcome."""
-    from app.assist import Retargeting, load_crp_assist
+    from app.assist import CRPAssist, Retargeting
     from app.policy_operator import PolicyOperator
     from app.rollout import run_episode
-    from crp.policy import CRPPolicy
     from scenes import make_operator
 
     out = {"key": job.key, "experiment": job.experiment, "task": job.task, "mode": job.mode}
-    out.update(operator=job.operator or "policy", seed=job.seed, **dict(job.labels))
+    out.update(operator=job.operator or "policy", seed=job.seed, M=job.M)
+    out.update(dict(job.labels))
     t0 = time.perf_counter()
     try:
         scene = _scene(job.task, job.scene_kwargs)
         if job.operator is None:  # a policy drives hand and wrist
-            policy = CRPPolicy.load(job.checkpoint, hand_spec=scene.hand.spec, M=job.M)
-            operator, assist = PolicyOperator(policy), None
+            operator, assist = PolicyOperator(_policy(job.checkpoint, scene.hand.spec, job.M)), None
         else:
             operator = make_operator(job.operator, scene)
             if job.checkpoint is None:
                 assist = Retargeting()
             else:
-                assist = load_crp_assist(job.checkpoint, job.mode, spec=scene.hand.spec)
-                assist.policy.M = job.M
+                policy = _policy(job.checkpoint, scene.hand.spec, job.M)
+                assist = CRPAssist(policy, name=job.mode, checkpoint=job.checkpoint)
         result = run_episode(scene, operator, assist, seed=job.seed)
         out.update(metrics=result["metrics"], duration_s=result["duration_s"], error=None)
     except Exception as exc:  # noqa: BLE001 - one failed episode must not end the evaluation
@@ -456,8 +570,10 @@ def run_episodes(cfg: Config, jobs: list[EpisodeJob], log) -> list[dict]:
 
 
 def run_calibration(cfg: Config, log) -> dict:
+    """The current -> force regression for both hands; {hand: report} or {hand: {"error": why}}."""
     from hands.calibrate import Config as CalConfig
-    from hands.calibrate import calibrate
+    from hands.calibrate import calibrate, plot
+    from hands.spec import get_hand
 
     results = {}
     for hand in ("leap", "dex3"):
@@ -467,12 +583,26 @@ def run_calibration(cfg: Config, log) -> dict:
             continue
         log(f"calibration: {hand}")
         kw = {"trials_per_finger": cfg.sizes.calibration_trials} if cfg.sizes.calibration_trials else {}
-        cal_cfg = CalConfig(hand=hand, out=path.parent, seed=cfg.seed, **kw)
-        report, arrays = calibrate(cal_cfg)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            report, arrays = calibrate(CalConfig(hand=hand, out=path.parent, seed=cfg.seed, **kw))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            plot(report, arrays, get_hand(hand), path.parent / "calibration.png")
+        except Exception as exc:  # noqa: BLE001 - reported as not available, the other hand still runs
+            results[hand] = {"error": f"calibration of {hand} failed: {type(exc).__name__}: {exc}"}
+            log(results[hand]["error"])
+            continue
         path.write_text(json.dumps(report, indent=2))
         results[hand] = report
     return results
+
+
+def _wall_total(out: Path, this_run: float) -> float:
+    """Wall time of every run into `out` so far (a resumed evaluation adds to it)."""
+    path = out / "wall_time.json"
+    before = json.loads(path.read_text())["total_s"] if path.exists() else 0.0
+    total = before + this_run
+    path.write_text(json.dumps({"total_s": total}))
+    return total
 
 
 def main(cfg: Config) -> int:
@@ -492,25 +622,68 @@ def main(cfg: Config) -> int:
         with log_path.open("a") as fh:
             fh.write(line + "\n")
 
-    log(f"eval size={cfg.size or ('smoke' if cfg.smoke else 'full')} experiments={','.join(experiments)}")
-    calibration = run_calibration(cfg, log) if "calibration" in experiments else None
-    plans = _models_for(tuple(experiments))
-    data = build_datasets(cfg, {p.dataset for p in plans}, log)
-    models = build_models(cfg, plans, data, log)
-    jobs = plan_episodes(cfg, tuple(experiments), models)
+    size = cfg.size or ("smoke" if cfg.smoke else "full")
+    log(f"eval size={size} experiments={','.join(experiments)} workers={cfg.workers}")
+    units = expand_units(tuple(experiments))
+    unavailable: dict[str, str] = {}
+    for unit in units:
+        for scene in UNIT_SCENES[unit]:
+            problem = scene_problem(scene)
+            if problem:
+                unavailable.setdefault(unit, problem)
+    for unit, why in unavailable.items():
+        log(f"{unit}: not available: {why}")
+    calibration = run_calibration(cfg, log) if "calibration" in units else None
+    live = [u for u in units if u not in unavailable and u != "calibration"]
+    plans = _models_for(tuple(live))
+    data, data_problems, notes = build_datasets(cfg, {p.dataset for p in plans}, log)
+    models, model_problems = build_models(cfg, plans, data, log)
+    for unit in live:
+        for plan in unit_models(unit):
+            why = data_problems.get(plan.dataset) or model_problems.get(plan.name)
+            if why:
+                unavailable.setdefault(unit, why)
+    live = [u for u in live if u not in unavailable]
+    jobs = plan_episodes(cfg, tuple(live), models)
     outcomes = run_episodes(cfg, jobs, log)
+    this_run = time.perf_counter() - t0
     meta = {
-        "size": cfg.size or ("smoke" if cfg.smoke else "full"),
+        "size": size,
         "sizes": asdict(cfg.sizes),
         "experiments": list(experiments),
+        "units": list(units),
+        "unavailable": unavailable,
+        "notes": notes,
         "seed": cfg.seed,
+        "seeds": {u: unit_seeds(cfg, u) for u in units if u != "calibration"},
+        "dataset_seeds": {
+            name: [j.seed for j in _dataset_jobs(name, cfg.sizes, cfg.seed)] for name in sorted(data)
+        },
         "models": {k: str(v) for k, v in models.items()},
-        "wall_s_this_run": time.perf_counter() - t0,
+        "workers": cfg.workers,
+        "wall_s_this_run": this_run,
+        "wall_s_total": _wall_total(cfg.out, this_run),
+        "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     write_report(cfg.out, outcomes, calibration, meta)
     errors = [o for o in outcomes if o.get("error")]
-    log(f"report: {cfg.out / 'report.md'} ({len(outcomes)} episodes, {len(errors)} errors)")
+    log(
+        f"report: {cfg.out / 'report.md'} ({len(outcomes)} episodes, {len(errors)} errors, "
+        f"{len(unavailable)} unit(s) not available, {this_run:.0f} s)"
+    )
     return 0
 
 
-__all__ = ["EXPERIMENTS", "SIZES", "Config", "EpisodeJob", "EvalError", "main", "plan_episodes", "run_job"]
+__all__ = [
+    "EXPERIMENTS",
+    "SIZES",
+    "UNITS",
+    "Config",
+    "EpisodeJob",
+    "EvalError",
+    "expand_units",
+    "main",
+    "plan_episodes",
+    "run_episodes",
+    "run_job",
+]

@@ -1,0 +1,227 @@
+"""The evaluation harness: aggregation and intervals against hand-made outcomes, the report,
+resume, and a tiny end-to-end run (calibration + board wiping + a scene that is not there)."""
+
+import json
+import math
+
+import pytest
+
+from app import eval_report as R
+from app import evaluate as E
+from app import paper_figures as P
+from app.stats import mean_ci, wilson
+
+
+def ep(unit, seed, metrics, error=None, **labels):
+    out = {"key": f"{unit}/{labels}/{seed}", "experiment": unit, "seed": seed, "metrics": metrics}
+    out.update(error=error, operator=labels.pop("operator", "policy"), **labels)
+    return out
+
+
+def cup(seed, op, mode, time_s, n_deformed, n_fail, n_cups=4):
+    m = {"time_s": time_s, "n_cups": n_cups, "n_deformed": n_deformed, "n_grasp_failures": n_fail}
+    m.update(success=n_deformed == 0 and n_fail == 0, deformed=n_deformed > 0, grasp_failure=n_fail > 0)
+    return ep("cup_stack", seed, m, operator=op, mode=mode)
+
+
+def test_cup_stack_rates_are_per_cup_and_times_use_t_interval():
+    outs = [
+        cup(0, "novice", "Retargeting", 20.0, 1, 0),
+        cup(1, "novice", "Retargeting", 24.0, 2, 1),
+        cup(2, "novice", "Retargeting", 22.0, 0, 9),  # more failures than cups: capped at 4
+        ep("cup_stack", 3, None, error="RolloutError: boom", operator="novice", mode="Retargeting"),
+        cup(0, "skilled", "CRP w/ current", 15.0, 0, 0),
+    ]
+    t = R.aggregate("cup_stack", outs)
+    assert [(r.labels["operator"], r.labels["mode"]) for r in t.rows] == [
+        (op, mode) for op in P.OPERATORS for mode in P.MODES
+    ]
+    row = t.rows[0]
+    assert (row.n, row.errors, row.seeds) == (3, 1, [0, 1, 2, 3])
+    assert row.stats["deformed"] == wilson(3, 12)
+    assert row.stats["grasp_failure"] == wilson(5, 12)
+    assert row.stats["time_s"] == mean_ci([20.0, 24.0, 22.0])
+    assert row.stats["success"].k == 0 and row.paper == P.CUP_STACK[("novice", "Retargeting")]
+    empty = t.rows[1]  # novice / CRP w/o current: no episodes, still a row
+    assert empty.n == 0 and math.isnan(empty.stats["time_s"].mean) and empty.stats["deformed"].n == 0
+
+
+def test_bottle_card_and_aggregation_figures():
+    outs = []
+    for i, outcome in enumerate(["stable", "stable", "slipped", "fell"]):
+        m = {"outcome": outcome, "success": outcome == "stable", "grasped": outcome != "fell"}
+        outs.append(ep("bottle_hold", i, m, mode="w/ current", load_g=250))
+    t = R.aggregate("bottle_hold", outs)
+    assert len(t.rows) == len(P.BOTTLE_HOLD)
+    row = next(r for r in t.rows if r.labels == {"load_g": 250, "mode": "w/ current"})
+    assert row.stats["stable"] == wilson(2, 4) and row.stats["slipped"] == wilson(1, 4)
+    assert row.stats["fell"] == wilson(1, 4) and row.stats["grasped"] == wilson(3, 4)
+
+    cards = [
+        {"n_cards": n, "success": n == 1, "tolerant": n in (1, 2), "multi": n >= 2, "missed": n == 0}
+        for n in (1, 1, 2, 0, 3)
+    ]
+    t = R.aggregate("card_pick", [ep("card_pick", i, c, mode="w/o current") for i, c in enumerate(cards)])
+    row = t.rows[0]
+    assert [r.labels["mode"] for r in t.rows] == list(P.POLICIES)
+    assert row.stats["strict"] == wilson(2, 5) and row.stats["tolerant"] == wilson(3, 5)
+    assert row.stats["two_plus"] == wilson(2, 5) and row.stats["missed"] == wilson(1, 5)
+
+    # hold success counts only episodes that grasped first; slipped still holds
+    agg = [
+        ep("agg", 0, {"grasped": True, "outcome": "stable"}, M=2),
+        ep("agg", 1, {"grasped": True, "outcome": "slipped"}, M=2),
+        ep("agg", 2, {"grasped": True, "outcome": "fell"}, M=2),
+        ep("agg", 3, {"grasped": False, "outcome": "fell"}, M=2),
+    ]
+    row = next(r for r in R.aggregate("agg", agg).rows if r.labels == {"M": 2})
+    assert row.stats["grasp"] == wilson(3, 4) and row.stats["hold"] == wilson(2, 3)
+
+
+def test_disagreement_is_paper_outside_interval_and_unjudged_is_listed():
+    # novice retargeting deforms every cup in sim (paper 43.3 %): outside [lo, 1]
+    outs = [cup(s, "novice", "Retargeting", 20.0 + s, 4, 0) for s in range(5)]
+    # skilled retargeting: 25 % deformed in sim and paper -> inside
+    outs += [cup(s, "skilled", "Retargeting", 20.0, 1, 0) for s in range(5)]
+    t = R.aggregate("cup_stack", outs)
+    found, unjudged = R.disagreements(t)
+    keys = {(d["row"]["operator"], d["row"]["mode"], d["figure"]) for d in found}
+    assert ("novice", "Retargeting", "deformed") in keys
+    assert ("skilled", "Retargeting", "deformed") not in keys
+    d = next(d for d in found if d["figure"] == "deformed")
+    assert d["direction"] == "higher" and d["ci95"][0] > P.CUP_STACK[("novice", "Retargeting")]["deformed"]
+    assert any("CRP w/ current" in u for u in unjudged)  # rows without episodes are not judged
+
+
+def test_missing_metric_is_reported_not_silently_dropped():
+    outs = [ep("board_wipe", 0, {"time_s": 5.0}, operator="novice", mode="Retargeting")]
+    t = R.aggregate("board_wipe", outs)
+    assert t.rows[0].stats["success"].n == 0
+    assert any("'success' missing from 1 of 1" in i for i in t.issues)
+
+
+def _all_units_outcomes():
+    outs = []
+    for s in range(2):
+        for op in P.OPERATORS:
+            for mode in P.MODES:
+                outs.append(cup(s, op, mode, 18.0 + s, s, 0))
+                outs.append(
+                    ep("board_wipe", s, {"success": bool(s), "time_s": 7.0 + s}, operator=op, mode=mode)
+                )
+        for kl in E.KL_WEIGHTS:
+            outs.append(
+                ep("kl_teleop", s, {"success": True}, operator="skilled", mode="CRP w/ current", kl=kl)
+            )
+            outs.append(
+                ep("kl_policy", s, {"grasped": bool(s), "outcome": "stable"}, mode="w/ current", kl=kl)
+            )
+        for h in E.HORIZONS:
+            outs.append(ep("horizon", s, {"success": s == 0, "time_s": 9.0}, mode="CRP w/ current", H=h))
+    return outs
+
+
+def test_write_report_has_every_row_and_not_available_units(tmp_path):
+    meta = {
+        "size": "smoke",
+        "sizes": {"epochs": 3},
+        "seed": 0,
+        "units": ["calibration", "cup_stack", "board_wipe", "card_pick", "kl_teleop", "kl_policy", "horizon"],
+        "unavailable": {"card_pick": "scene 'card_pick' does not import: ModuleNotFoundError"},
+        "seeds": {"cup_stack": [0, 1]},
+        "wall_s_this_run": 12.0,
+        "wall_s_total": 30.0,
+    }
+    calibration = {
+        "leap": {"rmse_g": 16.0, "r2": 0.96, "n_test": 50},
+        "dex3": {"error": "calibration failed: x"},
+    }
+    results = R.write_report(tmp_path, _all_units_outcomes(), calibration, meta)
+    md = (tmp_path / "report.md").read_text()
+    assert "**not available: scene 'card_pick' does not import" in md
+    assert "| dex3 | not available: calibration failed: x" in md
+    for op in P.OPERATORS:
+        for mode in P.MODES:
+            assert md.count(f"| {op} | {mode} |") == 2  # one row in the cup table, one in the wiping table
+    for kl in E.KL_WEIGHTS:
+        assert md.count(f"\n| {kl:g} |") == 2
+    assert "## Where the simulation disagrees with the paper" in md
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["meta"]["wall_s_total"] == 30.0 and on_disk["meta"]["seeds"]["cup_stack"] == [0, 1]
+    assert on_disk["experiments"]["card_pick"]["status"] == "not available"
+    cup_rows = on_disk["experiments"]["cup_stack"]["rows"]
+    assert len(cup_rows) == 6 and cup_rows[0]["figures"]["deformed"]["k"] == 1  # seed 1 deforms one cup
+    assert on_disk["disagreements"] == results["disagreements"]
+    for unit in ("calibration", "cup_stack", "board_wipe", "kl_teleop", "kl_policy", "horizon"):
+        assert (tmp_path / "plots" / f"{unit}.png").stat().st_size > 1000
+
+
+def test_resume_skips_episodes_already_done(tmp_path, monkeypatch):
+    cfg = E.Config(out=tmp_path, size="tiny", workers=1, progress=False)
+    jobs = [E.EpisodeJob("card_pick", "card_pick", "w/ current", s, checkpoint="x.pt") for s in range(3)]
+    done = {"key": jobs[0].key, "experiment": "card_pick", "seed": 0, "metrics": {"success": True}}
+    (tmp_path / "episodes.jsonl").write_text(json.dumps(done) + "\n")
+    ran = []
+
+    def fake(job):
+        ran.append(job.key)
+        return {"key": job.key, "experiment": job.experiment, "seed": job.seed, "metrics": {"success": False}}
+
+    monkeypatch.setattr(E, "run_job", fake)
+    outs = E.run_episodes(cfg, jobs, log=lambda msg: None)
+    assert ran == [jobs[1].key, jobs[2].key]
+    assert [o["key"] for o in outs] == [j.key for j in jobs] and outs[0]["metrics"]["success"] is True
+    ran.clear()
+    E.run_episodes(cfg, jobs, log=lambda msg: None)
+    assert ran == []
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 3
+
+
+def test_plan_covers_every_condition_with_paired_seeds():
+    cfg = E.Config(size="smoke")
+    names = {p.name for p in E._models_for(E.EXPERIMENTS)}
+    jobs = E.plan_episodes(cfg, E.EXPERIMENTS, {n: f"{n}.pt" for n in names})
+    wipe = [j for j in jobs if j.experiment == "board_wipe"]
+    assert len(wipe) == len(P.OPERATORS) * len(P.MODES) * cfg.sizes.wipe_trials
+    seeds: dict = {}
+    for j in wipe:
+        seeds.setdefault((j.operator, j.mode), []).append(j.seed)
+    assert len(seeds) == 6 and len({tuple(v) for v in seeds.values()}) == 1  # the same seeds everywhere
+    assert len(set(next(iter(seeds.values())))) == cfg.sizes.wipe_trials
+    bottle = {(dict(j.labels)["load_g"], j.mode) for j in jobs if j.experiment == "bottle_hold"}
+    assert bottle == set(P.BOTTLE_HOLD)
+    assert {dict(j.labels)["M"] for j in jobs if j.experiment == "agg"} == set(P.AGGREGATION)
+    assert len({j.key for j in jobs}) == len(jobs)
+    with pytest.raises(E.EvalError, match="unknown experiment"):
+        E.main(E.Config(only=("juggling",)))
+
+
+@pytest.mark.slow
+def test_tiny_run_end_to_end_with_a_missing_scene(tmp_path, monkeypatch):
+    import scenes
+
+    monkeypatch.setitem(scenes.SCENES, "card_pick", "scenes.not_written_yet:CardPickScene")
+    out = tmp_path / "eval"
+    cfg = E.Config(
+        out=out, size="tiny", only=("calibration", "board_wipe", "card_pick"), workers=1, progress=False
+    )
+    assert E.main(cfg) == 0
+    md = (out / "report.md").read_text()
+    assert "**not available: scene 'card_pick' (scenes.not_written_yet:CardPickScene) does not import" in md
+    res = json.loads((out / "results.json").read_text())
+    rows = res["experiments"]["board_wipe"]["rows"]
+    assert {(r["labels"]["operator"], r["labels"]["mode"]) for r in rows} == {
+        (op, m) for op in P.OPERATORS for m in P.MODES
+    }
+    assert all(r["n"] + r["errors"] == 1 for r in rows)
+    for op in P.OPERATORS:
+        for mode in P.MODES:
+            assert f"| {op} | {mode} |" in md
+    assert set(res["experiments"]["calibration"]["hands"]) == {"leap", "dex3"}
+    assert res["meta"]["seeds"]["board_wipe"] and res["meta"]["wall_s_total"] > 0
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 6
+    # a second run resumes: nothing is collected, trained or run again
+    assert E.main(cfg) == 0
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
+    assert "episodes: 6 done earlier, 0 to run" in (out / "eval.log").read_text()
