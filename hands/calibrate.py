@@ -297,6 +297,8 @@ def calibrate(cfg: Config) -> tuple[dict, dict]:
         "n_test": int(is_test.sum()),
         "max_force_g": float(force_g.max()),
         "force_std_g": float(force_g[is_test].std()),
+        # like-for-like across force ranges: sqrt(1 - R^2); the paper's is ~0.1 (Dex3), ~0.22 (LEAP)
+        "rmse_over_force_std": rmse / float(force_g[is_test].std()),
         "median_window": cfg.median_window,
         "current_unit": spec.current_unit,
         "noise": cfg.noise,

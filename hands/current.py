@@ -49,6 +49,8 @@ class CurrentSensor:
         self._k_lsb = self._inv_k * inv_lsb
         self._viscous_lsb = self._viscous * inv_lsb
         self._coulomb_lsb = self._coulomb * inv_lsb
+        self._inv_band = np.full(self._offset.size, 1.0 / COULOMB_BAND)
+        self._lsb = np.full(self._offset.size, float(params.lsb))  # array operands: faster ufunc calls
         self.n = self._offset.size
         self._buf = np.empty((0, self.n))
         self._i = 0
@@ -85,10 +87,10 @@ class CurrentSensor:
         i += row
         np.multiply(self._viscous_lsb, dq, out=tmp)
         i += tmp
-        np.multiply(dq, 1.0 / COULOMB_BAND, out=tmp)
+        np.multiply(dq, self._inv_band, out=tmp)
         np.tanh(tmp, out=tmp)
         tmp *= self._coulomb_lsb
         i += tmp
         np.rint(i, out=i)
-        i *= self.params.lsb
+        i *= self._lsb
         return i
