@@ -5,6 +5,7 @@ the tests that need the files skip, saying why, when that folder is absent.
 """
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 
 from hands import get_hand
 from hands.errors import HandError
-from hands.menagerie import joint_map
+from hands.menagerie import joint_map, menagerie_xml
 from hands.models import PALM_BODY, build_hand_mjspec
 from hands.sim import SimHand
 
@@ -56,6 +57,19 @@ def test_missing_files_are_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
     with pytest.raises(HandError, match=r"leap_hand.*MENAGERIE_ROOT"):
         build_hand_mjspec(get_hand("leap"), "menagerie")
+
+
+def test_without_the_package_menagerie_root_still_resolves(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "mujoco_menagerie", None)  # import fails: package absent
+    monkeypatch.setenv("MENAGERIE_ROOT", str(tmp_path))
+    (tmp_path / "unitree_g1").mkdir()
+    (tmp_path / "unitree_g1" / "g1_with_hands.xml").write_text("<mujoco/>")
+    assert menagerie_xml(get_hand("dex3_left")) == tmp_path / "unitree_g1" / "g1_with_hands.xml"
+    with pytest.raises(HandError, match="right_hand.xml is missing"):
+        menagerie_xml(get_hand("leap"))
+    monkeypatch.delenv("MENAGERIE_ROOT")
+    with pytest.raises(HandError, match=r"pip install 'cat-studio\[menagerie\]'.*MENAGERIE_ROOT"):
+        menagerie_xml(get_hand("leap"))
 
 
 @needs_files
