@@ -3,8 +3,9 @@
 sim_overhead_ratio: SimHand control steps per second (command + step + read,
 the current model included) divided by a raw loop doing the same physics on
 the same compiled model (write ctrl, `mj_step(nstep=substeps)`), measured in
-one run, interleaved in blocks so load changes hit both alike; the median
-over blocks. Goal >= 0.9. Reported per hand and the minimum over hands.
+one run, interleaved in short alternating blocks over four stretches of an
+open-close sweep; each stretch's best time per loop (load bursts on a shared
+machine only add time). Goal >= 0.9. Per hand, and the minimum over hands.
 
 calibration_{s,r2,rmse_g}_<hand>: `cat-studio calibrate` with its defaults.
 """
@@ -55,23 +56,24 @@ def overhead_ratio(name: str) -> dict:
     model, k, act = hand.model, hand.substeps, hand._act_idx
     raw = copy.copy(hand.data)
     sweep = _targets(spec, 4 * TICKS)
-    ratios, sim_rates, raw_rates = [], [], []
+    t_sim = np.full((BLOCKS, 1), np.inf).repeat(4, axis=1)
+    t_raw = t_sim.copy()
     for b in range(BLOCKS):
-        targets = sweep[(b % 4) * TICKS : (b % 4 + 1) * TICKS]
+        g = b % 4
+        targets = sweep[g * TICKS : (g + 1) * TICKS]
         # alternate which loop goes first, so warm caches favour neither
-        if b % 2:
-            t_raw = _time_raw(model, raw, act, k, targets)
-            t_sim = _time_sim(hand, targets)
+        if (b // 4) % 2:
+            t_raw[b, g] = _time_raw(model, raw, act, k, targets)
+            t_sim[b, g] = _time_sim(hand, targets)
         else:
-            t_sim = _time_sim(hand, targets)
-            t_raw = _time_raw(model, raw, act, k, targets)
-        ratios.append(t_raw / t_sim)
-        sim_rates.append(TICKS / t_sim)
-        raw_rates.append(TICKS / t_raw)
+            t_sim[b, g] = _time_sim(hand, targets)
+            t_raw[b, g] = _time_raw(model, raw, act, k, targets)
+    # best time per stretch of the sweep: load bursts on a shared machine only ever add time
+    best_sim, best_raw = t_sim.min(axis=0).sum(), t_raw.min(axis=0).sum()
     return {
-        f"sim_overhead_ratio_{name}": float(np.median(ratios)),
-        f"sim_control_steps_per_s_{name}": float(np.median(sim_rates)),
-        f"raw_control_steps_per_s_{name}": float(np.median(raw_rates)),
+        f"sim_overhead_ratio_{name}": float(best_raw / best_sim),
+        f"sim_control_steps_per_s_{name}": float(4 * TICKS / best_sim),
+        f"raw_control_steps_per_s_{name}": float(4 * TICKS / best_raw),
     }
 
 
