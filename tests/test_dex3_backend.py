@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
+import threading
 import time
 
 import numpy as np
@@ -296,3 +297,29 @@ def test_side_comes_from_the_spec_and_mismatches_are_errors():
         Dex3Hand(SPEC, config(domain, kp=(1.0,) * 6))
     with pytest.raises(HandError, match="not a Dex3-1"):
         Dex3Emulator(get_hand("leap"))
+
+
+def test_a_state_with_too_few_motors_is_a_spec_mismatch():
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.topic import Topic
+
+    domain = next(_DOMAINS)
+    t.open_domain(domain, t.dds_config("lo"))
+    dp = DomainParticipant(domain)
+    writer = DataWriter(dp, Topic(dp, t.state_topic("left"), t.HandState_))
+    stop = threading.Event()
+
+    def publish():  # a node that speaks the type but reports only 3 motors
+        while not stop.is_set():
+            writer.write(t.HandState_(motor_state=[t.MotorState_() for _ in range(3)]))
+            stop.wait(1 / 30)
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(SpecMismatchError, match="has 3 motor states, expected 7"):
+            Dex3Hand(SPEC, config(domain, connect_timeout_s=2.0))
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)

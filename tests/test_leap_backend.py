@@ -201,6 +201,33 @@ def test_motor_lost_mid_run_raises_and_holds_the_hand():
         assert torque[9] == 1 and (np.delete(torque, 9) == 0).all()
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the loop re-raises
+def test_studio_loop_stops_on_a_lost_motor_and_the_hand_stays_held():
+    with DxlEmulator(SPEC) as emu:
+        hand = LeapHand(SPEC, LeapConfig(port=emu.port, setup_retries=8, lost_after_s=0.15))
+        loop = ControlLoop(hand, LoopConfig(hz=30.0))
+        loop.add_stream(SweepStream())
+        loop.start()
+        time.sleep(0.5)
+        emu.set_missing([13])
+        deadline = time.monotonic() + 5.0
+        while loop.running and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not loop.running
+        assert isinstance(loop.error, HandError) and "motor id 13 (thumb_axl)" in str(loop.error)
+        assert any("motor id 13" in w for w in loop.warnings)  # what the studio shows
+        time.sleep(0.2)
+        n_goals = len(emu.goals())
+        with pytest.raises(HandError, match="held"):
+            hand.command(np.zeros(16))
+        time.sleep(0.1)
+        assert len(emu.goals()) == n_goals
+        with pytest.raises(HandError, match="motor id 13"):
+            hand.close()
+        torque = emu.registers("torque_enable")
+        assert torque[13] == 1 and (np.delete(torque, 13) == 0).all()
+
+
 def test_close_disables_torque_everywhere_and_is_idempotent():
     with DxlEmulator(SPEC) as emu:
         hand = LeapHand(SPEC, LeapConfig(port=emu.port, setup_retries=8))
