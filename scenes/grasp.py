@@ -41,8 +41,11 @@ THUMB_REACH = 0.125  # m, the straight thumb's tip below the wrist (its skin)
 TABLE_CLEAR = 0.012  # m, thumb tip clearance over the table / pedestal top
 # The thumb hangs below the object's bottom for small objects: those stand on a narrow
 # pedestal (a post) so the thumb clears the table, as a person would pick them off a stand.
-PEDESTAL_RADIUS = 0.012  # m
+PEDESTAL_RADIUS = 0.005  # m (thin: the thumb curls past it)
 TOUCH_GRACE = 0.2  # s
+# Small objects go where the thumb tip meets the index tip at closure ~1 (a fingertip pinch).
+SMALL_RADIUS = 0.02  # m
+TIP_PINCH = (0.105, 0.06, -0.074)  # m, wrist frame
 PINCH_Z = -0.055  # m, small objects sit at least this deep under the palm (where thumb meets index)
 
 
@@ -62,6 +65,8 @@ def horizontal_radius(obj: ObjectSpec) -> float:
 def grasp_center(obj: ObjectSpec) -> np.ndarray:
     """(3,) m: where the object's axis point at its centre height sits in the wrist frame."""
     hh = obj.half_height
+    if horizontal_radius(obj) < SMALL_RADIUS:
+        return np.array(TIP_PINCH)
     x = THUMB_FACE_X + THUMB_CLEAR + horizontal_radius(obj)
     return np.array([x, GRASP_Y, min(-(PALM_BOTTOM + PALM_GAP + hh), PINCH_Z)])
 
@@ -138,6 +143,7 @@ class DigitForceClosure(ClosureController):
     """
 
     TOUCH = 0.25  # x target, force of a side waiting for the other one
+    BACKOFF = 3.0  # x gain when easing off (a person relaxes faster than they squeeze)
     cap = np.inf  # N, never aim above this (set below the yield force of fragile objects)
 
     def start(self, obj: str, s0: float = 0.0, target: float = 1.0) -> None:
@@ -156,12 +162,15 @@ class DigitForceClosure(ClosureController):
         self.touched |= forces > 0.1 * target
         both = bool(self.touched.all())
         goal = target if both else self.TOUCH * target
+        peak = float(forces.max())
         for i in range(2):
             if not self.touched[i]:
                 self.s[i] += self.p["close_rate"] * dt
-            else:
-                err = (goal - forces[i]) / target
-                self.s[i] += float(np.clip(self.p["force_gain"] * err, -1.5, 0.6)) * dt
+                continue
+            # squeezing on one side loads the other: back both off once either is over the goal
+            err = (goal - (peak if peak > goal else forces[i])) / target
+            gain = self.p["force_gain"] * (self.BACKOFF if err < 0 else 1.0)
+            self.s[i] += float(np.clip(gain * err, -1.5, 0.6)) * dt
         ok = both and bool(np.all(np.abs(forces - target) < 0.3 * target))
         self.hold_ticks = self.hold_ticks + 1 if ok else 0
         self.s = np.maximum(self.s, 0.0)
