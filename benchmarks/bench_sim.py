@@ -22,8 +22,8 @@ from hands.calibrate import Config, calibrate
 from hands.sim import SimHand
 from hands.spec import get_hand
 
-TICKS = 30  # control periods per block (1 s of simulated time)
-BLOCKS = 61  # short interleaved blocks: a load burst on the shared machine spoils few of them
+TICKS = 10  # control periods per block (1/3 s of simulated time)
+BLOCKS = 161  # short interleaved blocks: a load burst on the shared machine spoils few of them
 
 
 def _targets(spec, n: int) -> np.ndarray:

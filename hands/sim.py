@@ -111,6 +111,13 @@ class SimHand(Hand):
         self._act_sel = _selector(self._act_idx)
         self._lower = spec.lower_array
         self._upper = spec.upper_array
+        # live views into MjData (its buffers never move), read and written in place per tick;
+        # None where the layout needs fancy indexing
+        d = self.data
+        self._q_view = _view(d.qpos, self._qpos_sel)
+        self._dq_view = _view(d.qvel, self._dof_sel)
+        self._tau_view = _view(d.actuator_force, self._act_sel)
+        self._ctrl_view = _view(d.ctrl, self._act_sel)
         self._site_ids = np.array([m.site(s).id for s in spec.fingertip_sites])
         self._tip_bodies = m.site_bodyid[self._site_ids].copy()
         self._wrist_qadr = int(m.jnt_qposadr[m.joint(WRIST_JOINT).id])
@@ -127,8 +134,8 @@ class SimHand(Hand):
         d = self.data
         return HandState(
             stamp=float(d.time),
-            q=d.qpos[self._qpos_sel].copy(),
-            dq=d.qvel[self._dof_sel].copy(),
+            q=d.qpos[self._qpos_idx] if self._q_view is None else self._q_view.copy(),
+            dq=d.qvel[self._dof_idx] if self._dq_view is None else self._dq_view.copy(),
             current=self._current.copy(),
         )
 
@@ -142,7 +149,10 @@ class SimHand(Hand):
             q = self._checked_target(q_ref)  # raises, naming what is wrong
         else:  # the same clip as Hand._checked_target, without rebuilding the limit arrays
             q = np.minimum(np.maximum(q, self._lower), self._upper)
-        self.data.ctrl[self._act_sel] = q
+        if self._ctrl_view is None:
+            self.data.ctrl[self._act_idx] = q
+        else:
+            self._ctrl_view[:] = q
         return q
 
     def close(self) -> None:
@@ -178,7 +188,9 @@ class SimHand(Hand):
 
     def _sample_current(self) -> None:
         d = self.data
-        self._current = self._sensor(d.actuator_force[self._act_sel], d.qvel[self._dof_sel])
+        tau = d.actuator_force[self._act_idx] if self._tau_view is None else self._tau_view
+        dq = d.qvel[self._dof_idx] if self._dq_view is None else self._dq_view
+        self._current = self._sensor(tau, dq)
 
     def reset(self, q: np.ndarray | None = None, seed: int | None = None) -> None:
         """Back to rest at joint pose q (n,) rad (default spec.open_pose), wrist at its target.
@@ -264,6 +276,11 @@ class SimHand(Hand):
     def joint_positions(self) -> np.ndarray:
         """(n,) rad, true joint positions (same as read().q, without building a HandState)."""
         return self.data.qpos[self._qpos_idx]
+
+
+def _view(array: np.ndarray, sel: slice | np.ndarray) -> np.ndarray | None:
+    """array[sel] as a view when `sel` is a slice, else None."""
+    return array[sel] if isinstance(sel, slice) else None
 
 
 def _selector(idx: np.ndarray) -> slice | np.ndarray:
