@@ -140,7 +140,10 @@ def test_interop_with_unitree_sdk2py_types():
     try:
         from unitree_sdk2py.idl.unitree_hg.msg import dds_ as hg
     except Exception as exc:  # the unitree-sdk2 1.0.1 wheel fails inside its own __init__
-        pytest.skip(f"unitree_sdk2py types do not import here ({type(exc).__name__}: {exc})")
+        pytest.skip(
+            f"unitree_sdk2py types do not import here ({type(exc).__name__}: {exc}); the unitree-sdk2 1.0.1 "
+            "wheel on PyPI fails inside its own __init__ (circular import of unitree_sdk2py.b2)"
+        )
     for name in UNITREE_HG:
         ours, theirs = getattr(t, name), getattr(hg, name)
         assert ours.__idl_typename__ == theirs.__idl_typename__
@@ -215,18 +218,51 @@ def test_studio_loop_10s_tau_est_kp_kd_and_mode_on_the_wire():
             assert c.kp == 0.0 and c.kd == 0.0
 
 
+def _sniff(domain: int):
+    """A plain DDS reader of rt/dex3/left/cmd on `domain`: what actually went on the wire."""
+    from cyclonedds.core import Qos
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.qos import Policy
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+
+    dp = DomainParticipant(domain)
+    topic = Topic(dp, t.cmd_topic("left"), t.HandCmd_)
+    return DataReader(dp, topic, qos=Qos(Policy.History.KeepLast(32)))
+
+
+def _take(reader, n: int = 1, timeout: float = 2.0) -> list:
+    got, deadline = [], time.monotonic() + timeout
+    while len(got) < n and time.monotonic() < deadline:
+        got += [x for x in reader.take(N=32) if hasattr(x, "motor_cmd")]
+        time.sleep(0.01)
+    return got
+
+
 def test_commands_carry_mode_byte_and_configured_gains():
     domain, emu = pair()
     with emu:
+        wire = _sniff(domain)
         hand = Dex3Hand(SPEC, config(domain, kp=(0.5,) * 7, kd=(0.1,) * 7))
         with hand:
+            hand.command(np.array(SPEC.open_pose))
+            msgs = _take(wire)
+            assert msgs, "no HandCmd_ seen on the wire"
+            for i, c in enumerate(msgs[-1].motor_cmd):
+                assert c.mode == i | (t.STATUS_ENABLED << 4)  # id | status 0x01 << 4, timeout bit clear
+                assert (c.kp, c.kd) == (np.float32(0.5), np.float32(0.1)) and c.dq == 0.0 and c.tau == 0.0
             target = np.array(SPEC.closed_pose) + 0.3  # partly beyond the limits
+            deadline = time.monotonic() + 2.0
+            while not emu.goals() and time.monotonic() < deadline:  # the emulator took the first one
+                time.sleep(0.02)
+            n_before = len(emu.goals())
+            assert n_before >= 1
             sent = hand.command(target)
             received, deadline = [], time.monotonic() + 2.0
-            while not received and time.monotonic() < deadline:
+            while len(received) <= n_before and time.monotonic() < deadline:
                 received = emu.goals()
                 time.sleep(0.02)
-            assert received, "the emulator received no HandCmd_"
+            assert len(received) > n_before, "the emulator received no second HandCmd_"
             g = received[-1]
             np.testing.assert_array_equal(g.kp, np.float32(0.5))
             np.testing.assert_array_equal(g.kd, np.float32(0.1))
@@ -235,9 +271,15 @@ def test_commands_carry_mode_byte_and_configured_gains():
             np.testing.assert_array_equal(sent, want.astype(np.float64))
             assert g.in_range
         assert emu.stats["bad_mode"] == 0
+        stops = [m for m in _take(wire, n=3) if m.motor_cmd[0].mode & 0x80]
+        assert stops, "close() sent no safe stop"
+        for i, c in enumerate(stops[-1].motor_cmd):
+            assert t.parse_mode(c.mode) == (i, t.STATUS_ENABLED, True) and c.kp == 0.0 and c.kd == 0.0
         with pytest.raises(HandError, match="closed"):
             hand.read()
-        hand.close()  # idempotent
+        n_sent = hand.stats["writes"]
+        hand.close()  # idempotent: nothing more is sent
+        assert hand.stats["writes"] == n_sent
 
 
 def test_stale_state_is_counted_and_lost_state_holds_the_hand():
