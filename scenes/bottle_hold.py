@@ -27,11 +27,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from hands.models import WRIST_TARGET
+from hands.models import PALM_BODY, WRIST_TARGET
 from scenes.base import Operator, Scene
 from scenes.objects import get_object
 from scenes.operators import ForceClosure, Phase, PhaseOperator, Synergy, leap_wrap_synergy
-from scenes.scene_utils import HandObjectScene, PlacedObject, add_object, quat_from_axis_angle, yaw_quat
+from scenes.scene_utils import (
+    HandObjectScene,
+    PlacedObject,
+    add_object,
+    quat_from_axis_angle,
+    yaw_quat,
+)
 
 G = 9.81
 BOTTLE = "bottle"
@@ -42,6 +48,7 @@ PALM_GAP = 0.002  # m
 FINGER_RADIUS = 0.011  # m, LEAP finger capsules (hands.models)
 LATERAL_QUAT = quat_from_axis_angle(np.array([1.0, 0.0, 0.0]), np.pi / 2)  # wrist y up, palm to +y
 FINGERS = ("index", "middle", "ring")
+PALM_GEOM = "palm_geom"
 
 
 class BottleHoldError(ValueError):
@@ -72,6 +79,7 @@ class BottleHoldScene(HandObjectScene, Scene):
     time_limit:      s, episode length (the pour ends at least `hold_after` s before it)
     slip_limit_mm:   relative motion above which a held bottle counts as slipped
     bottle:          object registry name of the bottle
+    palm_friction:   None (the hand model's own), or another palm-bottle friction
     """
 
     name = "bottle_hold"
@@ -90,6 +98,7 @@ class BottleHoldScene(HandObjectScene, Scene):
         hold_after: float = 2.0,
         slip_limit_mm: float = 5.0,
         bottle: str = "water_bottle",
+        palm_friction: float | None = None,
         physics_hz: float = 600.0,
         noise: bool = True,
     ):
@@ -112,6 +121,7 @@ class BottleHoldScene(HandObjectScene, Scene):
         self.nominal_duration = nominal_duration
         self.slip_limit_mm = slip_limit_mm
         self.obj = get_object(bottle)
+        self.palm_friction = palm_friction
         self.wrist_start_pos = tuple(self.grasp_wrist(np.array([0.0, 0.0]))[0] + [0.0, -0.06, 0.0])
         self._build(physics_hz=physics_hz, noise=noise)
         self.bound = self.objects[BOTTLE]
@@ -131,9 +141,21 @@ class BottleHoldScene(HandObjectScene, Scene):
 
     # --- HandObjectScene hooks ------------------------------------------------------
     def _add_objects(self, mjspec) -> list[PlacedObject]:
-        return [
-            add_object(mjspec, self.obj, BOTTLE, [0, 0, self.obj.half_height], physics_hz=self.physics_hz)
-        ]
+        placed = add_object(
+            mjspec, self.obj, BOTTLE, [0, 0, self.obj.half_height], physics_hz=self.physics_hz
+        )
+        if self.palm_friction is None:
+            return [placed]
+        # Optionally a palm plate of another friction than the hand model's: it then meets the
+        # bottle through explicit pairs.
+        for body in (placed.core_body, *placed.pad_bodies):
+            mjspec.add_exclude(bodyname1=PALM_BODY, bodyname2=body)
+        geoms = [f"{BOTTLE}_core"] + [f"{b}_geom" for b in placed.pad_bodies]
+        for geom in geoms:
+            pair = mjspec.add_pair(geomname1=PALM_GEOM, geomname2=geom)
+            pair.condim = 3
+            pair.friction = [self.palm_friction, self.palm_friction, 0.005, 0.0001, 0.0001]
+        return [placed]
 
     def _place(self, rng: np.random.Generator) -> None:
         xy = rng.uniform(-0.01, 0.01, 2)
