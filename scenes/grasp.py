@@ -45,6 +45,8 @@ PEDESTAL_RADIUS = 0.005  # m (thin: the thumb curls past it)
 TOUCH_GRACE = 0.2  # s
 # Small objects go where the thumb tip meets the index tip at closure ~1 (a fingertip pinch).
 SMALL_RADIUS = 0.02  # m
+TALL = 0.05  # m, half height above which an object is held by its top part only
+TALL_GRIP = 1.5  # x grip force on tall objects
 TIP_PINCH = (0.105, 0.06, -0.074)  # m, wrist frame
 PINCH_Z = -0.055  # m, small objects sit at least this deep under the palm (where thumb meets index)
 
@@ -52,6 +54,8 @@ PINCH_Z = -0.055  # m, small objects sit at least this deep under the palm (wher
 def grip_target(obj: ObjectSpec) -> float:
     """N: the contact force a careful operator aims for on `obj` (below yield; enough for its weight)."""
     hold = float(np.clip(2.0 * obj.mass * G / obj.friction, 0.8, 3.0))
+    if obj.half_height > TALL:  # held by its top only: the grip must also stop it tipping
+        hold *= TALL_GRIP
     if obj.yield_force is not None:
         return min(hold, 0.5 * obj.yield_force)
     return hold
@@ -143,6 +147,7 @@ class DigitForceClosure(ClosureController):
     """
 
     TOUCH = 0.25  # x target, force of a side waiting for the other one
+    COUPLED = 1.0  # x goal: above this on either side, both sides ease off
     BACKOFF = 3.0  # x gain when easing off (a person relaxes faster than they squeeze)
     cap = np.inf  # N, never aim above this (set below the yield force of fragile objects)
 
@@ -168,7 +173,7 @@ class DigitForceClosure(ClosureController):
                 self.s[i] += self.p["close_rate"] * dt
                 continue
             # squeezing on one side loads the other: back both off once either is over the goal
-            err = (goal - (peak if peak > goal else forces[i])) / target
+            err = (goal - (peak if peak > self.COUPLED * goal else forces[i])) / target
             gain = self.p["force_gain"] * (self.BACKOFF if err < 0 else 1.0)
             self.s[i] += float(np.clip(gain * err, -1.5, 0.6)) * dt
         ok = both and bool(np.all(np.abs(forces - target) < 0.3 * target))
