@@ -150,7 +150,8 @@ class _Metrics:
         return wilson(sum(1 for v in vals if v == value), len(vals))
 
     def mean(self, key: str) -> Mean:
-        return mean_ci([float(v) for v in self.values(key)])
+        """Mean duration with a t interval floored at 0 s."""
+        return mean_ci([float(v) for v in self.values(key)], floor=0.0)
 
     def per_cup(self, count_key: str) -> Rate:
         """sum(count) / sum(n_cups), each episode's count capped at its cups."""
@@ -426,7 +427,97 @@ def _calibration_lines(calibration: dict | None) -> list[str]:
     return lines
 
 
-def _disagreement_lines(found: list[dict], unjudged: dict, meta: dict) -> list[str]:
+# unit -> (dataset it trains on, the paper's demo count); the figure that says "it worked"
+_DATA = {
+    "cup_stack": ("grasp", 550),
+    "board_wipe": ("wipe", 100),
+    "bottle_hold": ("bottle", 100),
+    "card_pick": ("card", 150),
+    "agg": ("bottle", 100),
+    "kl_teleop": ("grasp", 550),
+    "kl_policy": ("bottle", 100),
+    "horizon": ("grasp", 550),
+}
+_MAIN = {
+    "bottle_hold": "stable",
+    "card_pick": "strict",
+    "agg": "grasp",
+    "kl_teleop": "success",
+    "kl_policy": "success",
+    "horizon": "success",
+}
+
+
+def _demos(unit: str, sizes: dict) -> int | None:
+    name = _DATA[unit][0]
+    try:
+        if name == "grasp":
+            return 10 * sizes["grasp_per_object"] + sizes["free_space"]
+        return sizes[{"wipe": "wipe_demos", "bottle": "bottle_demos", "card": "card_demos"}[name]]
+    except KeyError:
+        return None
+
+
+def explain(unit: str, table: Table | None, meta: dict) -> str:
+    """The likely reasons for a unit's disagreements: what its own numbers show, then the sim's limits."""
+    parts = []
+    sizes = meta.get("sizes", {})
+    if unit in _DATA and meta.get("size") != "full":
+        demos = _demos(unit, sizes)
+        demos = "?" if demos is None else demos
+        epochs = sizes.get("epochs") or "the preset's"
+        parts.append(
+            f"At size `{meta.get('size')}` the models learned from {demos} demos for {epochs} epoch(s) "
+            f"(paper: {_DATA[unit][1]} demos, 300 epochs); an undertrained model is the first suspect."
+        )
+    if table is not None and unit in _MAIN:
+        stats = [r.stats[_MAIN[unit]] for r in table.rows if r.stats[_MAIN[unit]].n]
+        if stats and sum(s.k for s in stats) == 0:
+            n = sum(s.n for s in stats)
+            parts.append(
+                f"The model never reached '{_MAIN[unit]}' in any condition ({n} trials): it has not "
+                "learned the task, so these rows say nothing yet about current versus no current."
+            )
+    if table is not None and unit in ("cup_stack", "board_wipe"):
+        key, better = ("deformed", "lower") if unit == "cup_stack" else ("success", "higher")
+        for op in P.OPERATORS:
+            rows = {r.labels["mode"]: r.stats[key] for r in table.rows if r.labels["operator"] == op}
+            base, crp = rows.get(P.MODES[0]), rows.get(P.MODES[2])
+            if base is None or crp is None or not (base.n and crp.n):
+                continue
+            if (crp.value - base.value) * (1 if better == "higher" else -1) < 0:
+                parts.append(
+                    f"For the {op} operator, CRP w/ current did worse than plain retargeting on {key} "
+                    f"({100 * crp.value:.0f} % vs {100 * base.value:.0f} %), the opposite of the paper: "
+                    "likely the trained model adds lag or bias to the scripted operator's command "
+                    "instead of the contact-aware correction the paper's model gave."
+                )
+    for note in meta.get("notes", []):
+        if unit in _DATA and note.startswith(f"dataset {_DATA[unit][0]}:") and "demonstrator success" in note:
+            parts.append(f"Training data: {note.split(': ', 1)[1]}.")
+    if unit == "calibration":
+        for hand, rep in (meta.get("calibration") or {}).items():
+            if "error" in rep:
+                continue
+            paper = P.CALIBRATION[hand]["rmse_g"]
+            if rep["rmse_g"] < paper / 2:
+                parts.append(
+                    f"{hand}: the sim fits better than the real hand ({rep['rmse_g']:.1f} g vs {paper} g): "
+                    "its current has none of the real servo's unmodelled friction and drift."
+                )
+            elif rep["rmse_g"] > 2 * paper:
+                parts.append(
+                    f"{hand}: the sim fits worse ({rep['rmse_g']:.1f} g vs {paper} g) on "
+                    f"{rep.get('trials_per_finger', '?')} press trials per finger and "
+                    f"{rep.get('n_test', '?')} test samples; with few trials one bad press "
+                    "(contact flicker) weighs heavily."
+                )
+    base = REASONS[unit]
+    parts.append(f"Beyond that, {base}" if parts else base[0].upper() + base[1:])
+    return " ".join(parts)
+
+
+def _disagreement_lines(found: list[dict], unjudged: dict, meta: dict, tables: dict) -> list[str]:
     lines = ["## Where the simulation disagrees with the paper", ""]
     sizes = meta.get("sizes", {})
     if meta.get("size") != "full":
@@ -448,7 +539,7 @@ def _disagreement_lines(found: list[dict], unjudged: dict, meta: dict) -> list[s
             lines.append(
                 f"- {label}, {d['figure']}: sim {_num(d['sim'])}, paper {_num(d['paper'])} ({d['direction']})"
             )
-        lines.append(f"\nLikely reason: {REASONS[unit]}\n")
+        lines.append(f"\nLikely reason: {explain(unit, tables.get(unit), meta)}\n")
     if any(unjudged.values()):
         lines.append("### Not judged (no interval: no episodes, or one trial for a mean)")
         for unit, items in unjudged.items():
@@ -599,6 +690,7 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
         md += [f"> note: {note}", ""]
     found_all: list[dict] = []
     unjudged: dict[str, list[str]] = {}
+    tables: dict[str, Table] = {}
     for unit in units:
         md += [f"## {TITLES[unit]}", ""]
         if unit in unavailable:
@@ -606,6 +698,7 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
             results["experiments"][unit] = {"status": "not available", "reason": unavailable[unit]}
             continue
         if unit == "calibration":
+            meta = dict(meta, calibration=calibration)
             md += _calibration_lines(calibration)
             if calibration and any("error" not in r for r in calibration.values()):
                 plot_calibration(calibration, plots / "calibration.png")
@@ -614,7 +707,7 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
             found_all += calibration_disagreements(calibration or {})
             md.append("")
             continue
-        table = aggregate(unit, outcomes)
+        table = tables[unit] = aggregate(unit, outcomes)
         md += render_table(table)
         plot_table(table, plots / f"{unit}.png")
         md += ["", f"![{unit}](plots/{unit}.png)", ""]
@@ -624,7 +717,7 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
         errs = [o for o in outcomes if o.get("experiment") == unit and o.get("error")]
         if errs:
             md.append(f"First episode error ({len(errs)} in all): `{errs[0]['key']}`: {errs[0]['error']}\n")
-    md += _disagreement_lines(found_all, unjudged, meta)
+    md += _disagreement_lines(found_all, unjudged, meta, tables)
     results["disagreements"] = found_all
     results["not_judged"] = unjudged
     out.mkdir(parents=True, exist_ok=True)
@@ -633,4 +726,4 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
     return results
 
 
-__all__ = ["REASONS", "TITLES", "Table", "aggregate", "disagreements", "write_report"]
+__all__ = ["REASONS", "TITLES", "Table", "aggregate", "disagreements", "explain", "write_report"]

@@ -11,6 +11,13 @@ Every stage is cached under `--out`, so a stopped run resumes where it stopped:
 
 Every episode is keyed by (experiment, condition, seed); its seed fixes the
 scene and the operator, so any line of episodes.jsonl can be re-run alone.
+
+An experiment whose scene does not import, whose dataset could not be collected
+or whose model could not be trained is not dropped: the report shows it as
+"not available: <reason>" and every other experiment still runs. Models train
+`--workers` at a time (one torch thread each); episodes run in `--workers`
+processes. Sizes: `full` (the paper's counts; hours), `smoke` (every table in
+minutes, small models, wide intervals), `tiny` (the test suite's).
 """
 
 from __future__ import annotations

@@ -79,7 +79,8 @@ def rate(flags: Iterable[bool]) -> Rate:
     return wilson(sum(flags), len(flags))
 
 
-def mean_ci(values: Sequence[float], confidence: float = 0.95) -> Mean:
+def mean_ci(values: Sequence[float], confidence: float = 0.95, floor: float | None = None) -> Mean:
+    """Mean with a t interval; `floor` clips the lower bound (e.g. 0 for durations)."""
     vals = [float(v) for v in values if v is not None and not math.isnan(float(v))]
     n = len(vals)
     if n == 0:
@@ -89,7 +90,8 @@ def mean_ci(values: Sequence[float], confidence: float = 0.95) -> Mean:
         return Mean(m, n, float("nan"), float("nan"))
     sd = math.sqrt(sum((v - m) ** 2 for v in vals) / (n - 1))
     half = _st.t.ppf(0.5 + confidence / 2, n - 1) * sd / math.sqrt(n)
-    return Mean(m, n, m - half, m + half)
+    lo = m - half if floor is None else max(floor, m - half)
+    return Mean(m, n, lo, m + half)
 
 
 def group_by(outcomes: Iterable[dict], *keys: str) -> dict[tuple, list[dict]]:

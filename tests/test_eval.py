@@ -40,7 +40,7 @@ def test_cup_stack_rates_are_per_cup_and_times_use_t_interval():
     assert (row.n, row.errors, row.seeds) == (3, 1, [0, 1, 2, 3])
     assert row.stats["deformed"] == wilson(3, 12)
     assert row.stats["grasp_failure"] == wilson(5, 12)
-    assert row.stats["time_s"] == mean_ci([20.0, 24.0, 22.0])
+    assert row.stats["time_s"] == mean_ci([20.0, 24.0, 22.0], floor=0.0)
     assert row.stats["success"].k == 0 and row.paper == P.CUP_STACK[("novice", "Retargeting")]
     empty = t.rows[1]  # novice / CRP w/o current: no episodes, still a row
     assert empty.n == 0 and math.isnan(empty.stats["time_s"].mean) and empty.stats["deformed"].n == 0

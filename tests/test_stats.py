@@ -48,6 +48,9 @@ def test_mean_ci_t_interval():
     single = mean_ci([5.0])
     assert single.mean == 5.0 and math.isnan(single.lo)
     assert mean_ci([]).n == 0
+    wide = mean_ci([1.0, 30.0])  # a t interval on 2 durations reaches below zero unless floored
+    assert wide.lo < 0 and mean_ci([1.0, 30.0], floor=0.0).lo == 0.0
+    assert mean_ci([1.0, 30.0], floor=0.0).hi == wide.hi
 
 
 def test_group_by_keeps_order_and_names_missing_key():
