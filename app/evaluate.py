@@ -86,7 +86,7 @@ class Config:
     only: tuple[str, ...] = ()
     """experiments to run (default: all): calibration cup_stack board_wipe bottle_hold card_pick ablations"""
     workers: int = 2
-    """worker processes for collection and episodes"""
+    """worker processes for collection, training and episodes"""
     seed: int = 0
     """base seed: dataset, training and trial seeds derive from it"""
     progress: bool = True
@@ -603,6 +603,21 @@ def run_calibration(cfg: Config, log) -> dict:
     return results
 
 
+def _check_resume(out: Path, identity: dict) -> None:
+    """A folder holds one evaluation: resuming it with another size or seed would mix them."""
+    path = out / "eval_config.json"
+    if path.exists():
+        before = json.loads(path.read_text())
+        if before != json.loads(json.dumps(identity)):
+            raise EvalError(
+                f"{out} holds an evaluation with size {before.get('size')!r}, seed {before.get('seed')} "
+                f"(sizes {before.get('sizes')}); this run asks for size {identity['size']!r}, seed "
+                f"{identity['seed']}: use another --out or the same settings"
+            )
+    else:
+        path.write_text(json.dumps(identity, indent=2))
+
+
 def _wall_total(out: Path, this_run: float) -> float:
     """Wall time of every run into `out` so far (a resumed evaluation adds to it)."""
     path = out / "wall_time.json"
@@ -630,6 +645,7 @@ def main(cfg: Config) -> int:
             fh.write(line + "\n")
 
     size = cfg.size or ("smoke" if cfg.smoke else "full")
+    _check_resume(cfg.out, {"size": size, "seed": cfg.seed, "sizes": asdict(cfg.sizes)})
     log(f"eval size={size} experiments={','.join(experiments)} workers={cfg.workers}")
     units = expand_units(tuple(experiments))
     unavailable: dict[str, str] = {}

@@ -1,6 +1,7 @@
 """The evaluation harness: aggregation and intervals against hand-made outcomes, the report,
 resume, and a tiny end-to-end run (calibration + board wiping + a scene that is not there)."""
 
+import dataclasses
 import json
 import math
 
@@ -225,3 +226,5 @@ def test_tiny_run_end_to_end_with_a_missing_scene(tmp_path, monkeypatch):
     assert E.main(cfg) == 0
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
     assert "episodes: 6 done earlier, 0 to run" in (out / "eval.log").read_text()
+    with pytest.raises(E.EvalError, match="size 'tiny', seed 0.*seed 1"):
+        E.main(dataclasses.replace(cfg, seed=1))
