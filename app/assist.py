@@ -100,13 +100,22 @@ class CRPAssist:
         return np.asarray(self.policy(state, q_cmd=q_cmd), dtype=np.float64)
 
 
-def load_crp_assist(path, name: str, spec=None) -> CRPAssist:
+def load_crp_assist(path, name: str, spec=None, threads: int | None = 1) -> CRPAssist:
     """Load checkpoint `path` with `crp.policy.CRPPolicy.load` and wrap it for mode `name`.
 
     With `spec`, a checkpoint for another hand is refused (the policy's own
-    loader is expected to check joint order too).
+    loader is expected to check joint order too). `threads`: torch's intra-op
+    threads for this process (None leaves them). One small inference per tick
+    gains nothing from several threads and they contend with the loop: on a
+    busy 2-core machine the paper-size model took ~0.6 ms per tick with 1
+    thread and 45-65 ms with 2.
     """
+    import torch
+
     from crp.policy import CRPPolicy  # torch is heavy: import only when a CRP mode is used
+
+    if threads is not None:
+        torch.set_num_threads(threads)
 
     policy = CRPPolicy.load(path)
     hand = getattr(policy, "hand_name", None) or getattr(getattr(policy, "checkpoint", None), "hand", None)

@@ -71,6 +71,8 @@ class Config:
     """folder searched for CRP checkpoints (*.pt)"""
     episode_rrd: bool = True
     """also save each kept episode's telemetry as .rrd beside its HDF5 file"""
+    view_hz: float = 30.0
+    """3D view and ghost update rate in the browser"""
     keypoint_port: int = 0
     """WebSocket port for the keypoint stream on 127.0.0.1 (0: off)"""
     seed: int = 0
@@ -215,6 +217,7 @@ class Studio:
             palm_body=palm,
             site_ids=sites,
             wrist_target=wrist,
+            view_hz=cfg.view_hz,
         )
         self.ui = StudioUI(self.server, self.loop, ctx, self.snapshots)
         self._start_keypoints()

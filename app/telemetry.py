@@ -14,7 +14,9 @@ Entity layout (one time axis, `time` = the hand's stamp in s, plus `tick`):
 The loop calls `submit(record)` (a non-blocking put into a bounded queue:
 when full the record is dropped and counted); a worker thread batches what
 arrived and sends it with `send_columns`. Rerun is never called on the
-control thread.
+control thread. A recorded episode's own `.rrd` gets exactly the ticks that
+went into its HDF5 file: the recording session hands those records over with
+`submit_episode(record)` between `begin_episode` and `end_episode`.
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class TelemetryConfig:
 
 
 def blueprint(spec: HandSpec):
-    """Plots by finger: for each finger, its currents above its positions; contacts, timing and events aside."""
+    """Plots by finger (its currents above its positions); contacts, timing and events aside."""
     import rerun.blueprint as rrb
 
     fingers = [
@@ -98,10 +100,10 @@ class CausalSmoother:
 class _Sink:
     """One Rerun recording and what it needs to close."""
 
-    def __init__(self, rec, path: Path | None = None, final: Path | None = None):
+    def __init__(self, rec, smoother: CausalSmoother, path: Path | None = None):
         self.rec = rec
+        self.smoother = smoother
         self.path = path
-        self.final = final
 
 
 class Telemetry:
@@ -120,17 +122,19 @@ class Telemetry:
         self._q: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
         self._episode_open = False
         self._stop = threading.Event()
-        self._smoother = CausalSmoother(spec.n_joints, cfg.smooth_k)
         self._episode: _Sink | None = None
         self._main: _Sink | None = None
         if cfg.mode not in ("serve", "spawn", "save", "off"):
             raise TelemetryError(f"unknown --rerun mode {cfg.mode!r}; choose serve, spawn, save or off")
         if cfg.mode != "off":
-            self._main = _Sink(self._open_main())
+            self._main = _Sink(self._open_main(), self._new_smoother())
         self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
         self._thread.start()
 
     # --- set-up --------------------------------------------------------------------------
+    def _new_smoother(self) -> CausalSmoother:
+        return CausalSmoother(self.spec.n_joints, self.cfg.smooth_k)
+
     def _new_stream(self):
         import rerun as rr
 
@@ -163,7 +167,7 @@ class Telemetry:
             except Exception as exc:
                 raise TelemetryError(
                     f"could not serve the Rerun web viewer on port {self.cfg.web_port}: {exc}"
-                )
+                ) from exc
             # renderer=webgl: headless / GPU-less browsers have no WebGPU
             self.url = (
                 f"http://127.0.0.1:{self.cfg.web_port}/?url={urllib.parse.quote(uri, safe='')}&renderer=webgl"
@@ -176,10 +180,19 @@ class Telemetry:
         self.submit(record)
 
     def submit(self, record) -> None:
-        if self._main is None and not self._episode_open:
+        """A record for the live recording (serve / spawn / save); nothing when that is off."""
+        if self._main is None:
             return
+        self._put("data", record)
+
+    def submit_episode(self, record) -> None:
+        """A record for the open episode's .rrd (the recorder's frames only); never blocks."""
+        if self._episode_open:
+            self._put("episode", record)
+
+    def _put(self, kind: str, record) -> None:
         try:
-            self._q.put_nowait(("data", record))
+            self._q.put_nowait((kind, record))
         except queue.Full:
             self.dropped += 1
 
@@ -238,29 +251,33 @@ class Telemetry:
                     items.append(self._q.get_nowait())
                 except queue.Empty:
                     break
-            batch: list = []
+            batches: dict[str, list] = {"data": [], "episode": []}
             for kind, arg in items:
-                if kind == "data":
-                    batch.append(arg)
+                if kind in batches:
+                    batches[kind].append(arg)
                     continue
-                self._send_safely(batch)
-                batch = []
+                self._send_batches(batches)
                 try:
                     self._handle(kind, arg)
                 except Exception as exc:  # keep the worker alive
                     print(f"[telemetry] {kind} failed: {type(exc).__name__}: {exc}")
                     if kind == "flush":
                         arg.set()
-            self._send_safely(batch)
+            self._send_batches(batches)
 
-    def _send_safely(self, batch: list) -> None:
-        if not batch:
-            return
-        try:
-            self._send(batch)
-        except Exception as exc:  # count the loss; the loop never sees it
-            self.dropped += len(batch)
-            print(f"[telemetry] send failed: {type(exc).__name__}: {exc}")
+    def _send_batches(self, batches: dict[str, list]) -> None:
+        for kind, sink in (("data", self._main), ("episode", self._episode)):
+            batch = batches[kind]
+            if not batch:
+                continue
+            batches[kind] = []
+            if sink is None:  # e.g. episode records that arrived after the episode ended
+                continue
+            try:
+                self._send(batch, sink)
+            except Exception as exc:  # count the loss; the loop never sees it
+                self.dropped += len(batch)
+                print(f"[telemetry] send failed: {type(exc).__name__}: {exc}")
 
     def _handle(self, kind: str, arg) -> None:
         import rerun as rr
@@ -274,7 +291,7 @@ class Telemetry:
             arg.parent.mkdir(parents=True, exist_ok=True)
             rec = self._new_stream()
             rec.set_sinks(rr.FileSink(str(arg)), default_blueprint=blueprint(self.spec))
-            self._episode = _Sink(rec, path=arg)
+            self._episode = _Sink(rec, self._new_smoother(), path=arg)
         elif kind == "end":
             self._close_episode(*arg)
         elif kind == "flush":
@@ -298,15 +315,14 @@ class Telemetry:
     def _sinks(self) -> list[_Sink]:
         return [s for s in (self._main, self._episode) if s is not None]
 
-    def _send(self, batch: list) -> None:
+    def _send(self, batch: list, sink: _Sink) -> None:
         import rerun as rr
 
-        sinks = self._sinks()
         n = len(batch)
         stamps = np.array([r.state.stamp for r in batch], dtype=np.float64)
         ticks = np.array([r.tick for r in batch], dtype=np.int64)
         raw = np.stack([np.asarray(r.state.current, dtype=np.float64) for r in batch])
-        smooth = np.stack([self._smoother(row) for row in raw])
+        smooth = np.stack([sink.smoother(row) for row in raw])
         q = np.stack([np.asarray(r.state.q, dtype=np.float64) for r in batch])
         q_cmd = np.stack([r.q_cmd for r in batch])
         crp = np.stack([r.q_ref for r in batch])
@@ -327,14 +343,13 @@ class Telemetry:
         for stage in stages:
             columns.append((f"timing/{stage}", np.array([r.timings.get(stage, np.nan) for r in batch])))
         index = [rr.TimeColumn("time", duration=stamps), rr.TimeColumn("tick", sequence=ticks)]
-        for sink in sinks:
-            for path, values in columns:
-                sink.rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values))
-            for r in batch:
-                if r.events:
-                    sink.rec.set_time("time", duration=r.state.stamp)
-                    sink.rec.set_time("tick", sequence=r.tick)
-                    for text in r.events:
-                        level = "WARN" if text.startswith("WARNING") else "INFO"
-                        sink.rec.log("events", rr.TextLog(text, level=level))
+        for path, values in columns:
+            sink.rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=values))
+        for r in batch:
+            if r.events:
+                sink.rec.set_time("time", duration=r.state.stamp)
+                sink.rec.set_time("tick", sequence=r.tick)
+                for text in r.events:
+                    level = "WARN" if text.startswith("WARNING") else "INFO"
+                    sink.rec.log("events", rr.TextLog(text, level=level))
         self.sent += n

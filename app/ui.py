@@ -226,8 +226,6 @@ class StudioUI:
                     depth_test=False,
                 )
                 tc.on_update(lambda e, i=i: self._on_tip(e, i))
-                tc.on_drag_start(lambda e: setattr(self, "_dragging", True))
-                tc.on_drag_end(lambda e: setattr(self, "_dragging", False))
                 self.tips.append(tc)
         self.wrist_gizmo = None
         if self.ctx.wrist_target is not None:
@@ -363,6 +361,7 @@ class StudioUI:
     def _on_tip(self, event, i: int) -> None:
         if event.client_id is None or self.snapshots.latest is None:
             return
+        self._dragging = getattr(event, "phase", "update") != "end"
         snap = self.snapshots.latest
         if not self._controls(event):
             self.view._fk(snap, snap.q_cmd)

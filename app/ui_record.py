@@ -94,10 +94,22 @@ class RecordingSession:
             self._path = rec.start(meta)
             if self.telemetry is not None:
                 self.telemetry.begin_episode(self._path.with_suffix(".rrd.partial"))
-            self.loop.attach_recorder(rec, make_frame)
+            self.loop.attach_recorder(rec, self._frame_fn())
             self.loop.log_event(f"recording started: {self._path.name}")
             self.state = RECORDING
             return self._path
+
+    def _frame_fn(self):
+        """make_frame, also handing the very same ticks to the episode's .rrd (loop thread)."""
+        tel = self.telemetry
+        if tel is None:
+            return make_frame
+
+        def frame(record: TickRecord):
+            tel.submit_episode(record)
+            return make_frame(record)
+
+        return frame
 
     def stop(self) -> int:
         """Stop feeding frames; returns how many the take has. Keep or discard next."""

@@ -1,15 +1,22 @@
 """The studio end to end in real headless Chromium (Playwright sync API).
 
 One studio (sim LEAP hand, Rerun served locally) and one browser are shared by
-the tests of this module; each test takes control back first. Screenshots for
-the README land in docs/img/.
+the tests of this module; each test takes control back first. No CRP
+checkpoint ships yet, so the fixture writes an untrained one of the paper's
+size (the timing test needs its cost, not its skill). Screenshots for the
+README land in docs/img/.
 """
 
 from __future__ import annotations
 
+import functools
+import http.server
 import os
 import socket
+import threading
 import time
+import urllib.parse
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +24,7 @@ import pytest
 
 from app.assist import CRP_CURRENT, RETARGETING, CRPAssist
 from app.studio import Config, Studio, StudioError, find_checkpoints
+from app.telemetry import joint_paths
 from hands.spec import get_hand
 
 CHROMIUM = "/usr/bin/chromium"
@@ -64,16 +72,50 @@ def make_hand_and_scene():
         return SimHand(get_hand("leap")), None
 
 
+def untrained_checkpoint(path: Path, spec, layout: str = "teleop") -> Path:
+    """A CRP checkpoint with random weights, the paper's model size and unit normalization."""
+    import torch
+
+    from crp.checkpoint import save_checkpoint
+    from crp.data import get_layout
+    from crp.model import CRPModel, ModelConfig
+
+    lay, n = get_layout(layout), spec.n_joints
+    mc = ModelConfig(obs_dim=lay.obs_dim(n), act_dim=lay.act_dim(n), n_current=n)
+    torch.manual_seed(0)
+    unit = {"lo": [-1.0] * mc.obs_dim, "hi": [1.0] * mc.obs_dim}
+    norm = {
+        "obs": unit,
+        "action": {"lo": [float(x) for x in spec.lower], "hi": [float(x) for x in spec.upper]},
+        "current": {"lo": [-1.0] * n, "hi": [1.0] * n},
+    }
+    return save_checkpoint(
+        path,
+        model=CRPModel(mc),
+        normalization=norm,
+        layout=layout,
+        hand=spec.name,
+        joint_names=spec.joint_names,
+        manifest_hash="untrained",
+        train_config={},
+        epoch=0,
+        metrics={},
+    )
+
+
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
     out = tmp_path_factory.mktemp("recordings")
+    ckpts = tmp_path_factory.mktemp("checkpoints")
+    untrained_checkpoint(ckpts / "leap_untrained_current.pt", get_hand("leap"))
     cfg = Config(
         rerun="serve",
         http_port=free_port(),
         rerun_web_port=free_port(),
         rerun_grpc_port=free_port(),
         out=out,
-        checkpoints=out / "none",
+        checkpoints=ckpts,
+        view_hz=15.0,  # software WebGL in the test browser competes with the loop for the CPU
     )
     hand, scene = make_hand_and_scene()
     st = Studio(cfg, hand=hand, scene=scene).start()
@@ -97,7 +139,7 @@ def browser():
 
 
 def open_page(browser, studio):
-    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.goto(studio.url)
     page.wait_for_selector("text=index_pip", timeout=30000)
     return page
@@ -111,19 +153,70 @@ def page(browser, studio):
 
 
 def take_control(page, studio):
-    btn = page.get_by_role("button", name="Take control")
+    btn = page.get_by_role("button", name="Take control", exact=True)
     if btn.count() and btn.first.is_visible():
         btn.first.click()
     wait_until(lambda: page.get_by_text("You have control.").count() > 0, what="control")
 
 
+def row(page, label: str):
+    """The GUI row (label + widget) whose label reads `label`."""
+    return page.locator(
+        f"xpath=//label[normalize-space(string(.))='{label}']"
+        "/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
+    ).first
+
+
 def set_number(page, label: str, value: float) -> None:
     """Type into the number box of the slider labelled `label` and commit it."""
-    box = page.locator(
-        f"xpath=//label[normalize-space(string(.))='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
-    )
-    box.first.fill(f"{value}")
-    box.first.press("Enter")
+    box = row(page, label).locator("input.mantine-NumberInput-input")
+    box.fill(f"{value}")
+    box.press("Enter")
+
+
+def number_value(page, label: str) -> float:
+    return float(row(page, label).locator("input.mantine-NumberInput-input").input_value())
+
+
+def choose(page, label: str, option: str) -> None:
+    """Pick `option` in the dropdown labelled `label` (a Mantine combobox, not a <select>)."""
+    row(page, label).locator("input[role=combobox]").click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def rrd_chunks(path) -> dict[str, list]:
+    """entity path -> chunks of a saved recording, read with Rerun's own RrdReader."""
+    import rerun as rr
+
+    out: dict[str, list] = {}
+    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
+        out.setdefault(chunk.entity_path, []).append(chunk)
+    return out
+
+
+def scalar_values(chunks) -> np.ndarray:
+    vals = []
+    for c in chunks:
+        batch = c.to_record_batch()
+        name = next(n for n in batch.schema.names if n.endswith("Scalars:scalars"))
+        vals += [v[0] for v in batch.column(name).to_pylist()]
+    return np.array(vals)
+
+
+def serve_folder(folder: Path) -> http.server.ThreadingHTTPServer:
+    """A static file server on 127.0.0.1 (CORS open) for the Rerun web viewer to load a .rrd from."""
+
+    class Handler(http.server.SimpleHTTPRequestHandler):
+        def end_headers(self):
+            self.send_header("Access-Control-Allow-Origin", "*")
+            super().end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(folder)))
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv
 
 
 def joint(name):
@@ -142,19 +235,46 @@ def test_slider_moves_the_sim_joint_target(page, studio):
 
 
 @pytest.mark.browser
+def test_loop_holds_30hz_with_crp_current_rerun_and_recording(page, studio):
+    take_control(page, studio)
+    assert studio.telemetry is not None and studio.telemetry.url  # Rerun is serving
+    choose(page, "Assist", CRP_CURRENT)  # loads the checkpoint listed for the mode
+    wait_until(lambda: studio.loop.mode == CRP_CURRENT, timeout=30, what="CRP w/ current running")
+    assert "leap_untrained_current.pt" in studio.loop._assists[CRP_CURRENT].checkpoint
+    page.get_by_role("button", name="Record", exact=True).click()
+    wait_until(lambda: studio.session.state == "recording", what="recording")
+    time.sleep(1.5)  # torch's first calls (JIT warm-up) are slow; the rate is judged after them
+    rates = []
+    for k in range(2):
+        set_number(page, "grasp", 0.3 * (k + 1))
+        for _ in range(6):  # the loop's own rate estimate (over its last ~1 s of ticks)
+            time.sleep(0.25)
+            rates.append(studio.loop.stats.rate_hz)
+    page.get_by_role("button", name="Stop", exact=True).click()
+    wait_until(lambda: studio.session.state == "stopped", what="stopped")
+    page.get_by_role("button", name="Discard", exact=True).click()
+    wait_until(lambda: studio.session.state == "idle", what="discarded")
+    assert studio.loop.mode == CRP_CURRENT and studio.loop.warnings.maxlen  # no fallback happened
+    assert not any("failed" in w for w in studio.loop.warnings), list(studio.loop.warnings)
+    # Loose (80 % of the target): here the software-rendering browser and the studio share 2 cores;
+    # without the browser the same set-up holds 30 Hz (benchmarks/bench_loop.py measures the margin).
+    assert np.median(rates) >= 24.0, rates
+    assert studio.telemetry.dropped == 0
+    choose(page, "Assist", RETARGETING)
+    wait_until(lambda: studio.loop.mode == RETARGETING, what="back to retargeting")
+
+
+@pytest.mark.browser
 def test_mode_switch_during_motion_has_no_jump(page, studio):
     take_control(page, studio)
     studio.loop.set_assist(CRP_CURRENT, CRPAssist(OffsetPolicy(), CRP_CURRENT))
     start = len(studio.sent)
     set_number(page, "grasp", 1.0)  # a large motion: ~10 ticks of per-tick-limited travel
-    select = page.locator(
-        "xpath=//label[normalize-space(string(.))='Assist']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//select"
-    )
-    select.select_option(CRP_CURRENT)
+    choose(page, "Assist", CRP_CURRENT)
     wait_until(lambda: studio.loop.mode == CRP_CURRENT, what="CRP mode")
     set_number(page, "grasp", 0.2)
     time.sleep(0.2)
-    select.select_option(RETARGETING)
+    choose(page, "Assist", RETARGETING)
     wait_until(lambda: studio.loop.mode == RETARGETING, what="back to retargeting")
     time.sleep(0.5)
     rows = studio.sent[start:]
@@ -170,17 +290,17 @@ def test_record_keep_writes_a_valid_episode(page, studio):
     from crp.episode import read_episode
 
     take_control(page, studio)
-    page.get_by_role("button", name="Record").click()
+    page.get_by_role("button", name="Record", exact=True).click()
     wait_until(lambda: studio.session.state == "recording", what="recording")
     set_number(page, "grasp", 0.6)
     time.sleep(1.0)
-    page.get_by_role("button", name="Stop").click()
+    page.get_by_role("button", name="Stop", exact=True).click()
     wait_until(lambda: studio.session.state == "stopped", what="stopped")
     frames = studio.session.frames
     assert frames >= 10
-    page.locator("select").filter(has_text="unmarked").select_option("success")
+    choose(page, "Outcome", "success")
     time.sleep(0.3)
-    page.get_by_role("button", name="Keep").click()
+    page.get_by_role("button", name="Keep", exact=True).click()
     wait_until(lambda: studio.session.kept, what="kept")
     studio.session.wait()
     ep = read_episode(studio.session.kept[-1], hand="leap")
@@ -188,8 +308,16 @@ def test_record_keep_writes_a_valid_episode(page, studio):
     assert ep.meta.success is True and ep.meta.assist_mode == RETARGETING
     assert np.all(np.diff(ep.time) > 0)
     np.testing.assert_allclose(ep.action[-1], studio.loop.q_cmd, atol=1e-9)
-    wait_until(lambda: studio.session.kept[-1].with_suffix(".rrd").exists(), what="episode .rrd")
+    rrd = studio.session.kept[-1].with_suffix(".rrd")
+    wait_until(rrd.exists, what="episode .rrd")
     wait_until(lambda: page.get_by_text("Episodes kept: 1").count() > 0, what="episode counter")
+    # the .rrd beside it holds the current of every joint, one value per recorded frame
+    chunks = rrd_chunks(rrd)
+    spec = studio.spec
+    for j, (finger, name) in enumerate(joint_paths(spec)):
+        raw = scalar_values(chunks[f"/hand/{finger}/current/{name}/raw"])
+        assert raw.shape == (frames,), (name, raw.shape)
+        np.testing.assert_allclose(raw, ep.current[:, j], rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.browser
@@ -204,12 +332,7 @@ def test_second_page_is_read_only_until_it_takes_control(browser, page, studio):
         set_number(other, "middle_pip", 1.5)
         time.sleep(0.8)
         assert abs(studio.loop.q_cmd[j] - 0.4) < 1e-6  # ignored...
-        box = other.locator(
-            "xpath=//label[normalize-space(string(.))='middle_pip']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
-        )
-        wait_until(
-            lambda: abs(float(box.first.input_value()) - 0.4) < 1e-6, what="reverted slider"
-        )  # ...reverted
+        wait_until(lambda: abs(number_value(other, "middle_pip") - 0.4) < 1e-6, what="reverted slider")
         take_control(other, studio)
         set_number(other, "middle_pip", 1.5)
         wait_until(lambda: abs(studio.loop.q_cmd[j] - 1.5) < 1e-6, what="second page drives")
@@ -229,12 +352,24 @@ def test_screenshots_of_studio_and_rerun(browser, page, studio):
     assert (IMG / "studio.png").stat().st_size > 10_000
     url = studio.telemetry.url
     assert url and "127.0.0.1" in url and "renderer=webgl" in url
-    rr_page = browser.new_page(viewport={"width": 1600, "height": 1000})
+    base = url.split("?")[0]
+    with urllib.request.urlopen(base, timeout=10) as resp:  # the live viewer is served...
+        assert resp.status == 200 and b"<canvas" in resp.read()
+    # ...but software WebGL cannot draw a live stream fast enough for a screenshot here,
+    # so the picture shows the kept episode's .rrd, opened by the same web viewer.
+    rr_page = browser.new_page(viewport={"width": 1280, "height": 800})
     try:
-        rr_page.goto(url)
-        rr_page.wait_for_selector("canvas", timeout=30000)
-        time.sleep(8)  # wasm start-up and the first plots
-        rr_page.screenshot(path=str(IMG / "rerun.png"))
+        assert studio.session.kept, "run with the recording test first"
+        rrd = studio.session.kept[-1].with_suffix(".rrd")
+        srv = serve_folder(rrd.parent)
+        try:
+            src = f"http://127.0.0.1:{srv.server_port}/{rrd.name}"
+            rr_page.goto(f"{base}?url={urllib.parse.quote(src, safe='')}&renderer=webgl")
+            rr_page.wait_for_selector("canvas#the_canvas_id.visible", timeout=60000)
+            time.sleep(6)  # loading the file and the first plots
+            rr_page.screenshot(path=str(IMG / "rerun.png"), timeout=60000)
+        finally:
+            srv.shutdown()
     finally:
         rr_page.close()
     assert (IMG / "rerun.png").stat().st_size > 10_000

@@ -77,11 +77,14 @@ def test_episode_rrd_kept_or_discarded(tmp_path):
     tel = Telemetry(spec, TelemetryConfig(mode="off"))
     tel.submit(record(spec, 0))  # off and no episode: nothing is queued
     tel.begin_episode(tmp_path / "ep.rrd.partial")
-    for t in range(5):
-        tel.submit(record(spec, t))
+    for t in range(8):
+        tel.submit(record(spec, t))  # the live recording is off: not in the episode either
+        if t < 5:
+            tel.submit_episode(record(spec, t))
     tel.end_episode(keep=True, final=tmp_path / "ep.rrd")
+    tel.submit_episode(record(spec, 8))  # no episode open: ignored
     tel.begin_episode(tmp_path / "gone.rrd.partial")
-    tel.submit(record(spec, 9))
+    tel.submit_episode(record(spec, 9))
     tel.end_episode(keep=False)
     tel.close()
     assert not (tmp_path / "gone.rrd.partial").exists() and not (tmp_path / "ep.rrd.partial").exists()
@@ -94,7 +97,7 @@ def test_full_queue_drops_and_counts_without_blocking(tmp_path):
     tel = Telemetry(spec, TelemetryConfig(mode="save", path=tmp_path / "x.rrd", queue_size=4))
     gate = threading.Event()
     real_send = tel._send
-    tel._send = lambda batch: (gate.wait(5), real_send(batch))  # a stalled viewer connection
+    tel._send = lambda batch, sink: (gate.wait(5), real_send(batch, sink))  # a stalled viewer connection
     for t in range(50):
         tel.submit(record(spec, t))
     assert tel.dropped >= 50 - 4 - 4 * 4  # at most one worker batch in flight plus the queue
