@@ -18,6 +18,7 @@ from app.assist import CRP_CURRENT, MODE_USES_CURRENT
 from hands.errors import CatStudioError
 from hands.spec import HandSpec
 
+ROOT = Path(__file__).resolve().parents[1]  # the project: `python -m app.cli` runs from here
 METRICS = "metrics.jsonl"
 BEST = "best.pt"
 
@@ -31,11 +32,19 @@ class RetrainManager:
 
     root:   folder for runs (one sub-folder per run);
     mode:   the CRP mode the new checkpoint is for (decides the layout);
-    epochs: training epochs (the `quick` preset otherwise).
+    epochs: training epochs (the `quick` preset otherwise);
+    threads: torch threads of the training process (it must not starve the control loop);
+    extra_args: more `cat-studio train` flags (e.g. a smaller model in tests).
     """
 
     def __init__(
-        self, spec: HandSpec, root: Path, mode: str = CRP_CURRENT, epochs: int = 30, threads: int = 1
+        self,
+        spec: HandSpec,
+        root: Path,
+        mode: str = CRP_CURRENT,
+        epochs: int = 30,
+        threads: int = 1,
+        extra_args: tuple[str, ...] = (),
     ):
         if mode not in MODE_USES_CURRENT:
             raise RetrainError(f"retrain mode must be one of {list(MODE_USES_CURRENT)}, got {mode!r}")
@@ -44,6 +53,7 @@ class RetrainManager:
         self.mode = mode
         self.epochs = epochs
         self.threads = threads
+        self.extra_args = tuple(extra_args)
         self.proc: subprocess.Popen | None = None
         self.run_dir: Path | None = None
         self.checkpoint: Path | None = None
@@ -54,20 +64,25 @@ class RetrainManager:
         layout = "teleop" if MODE_USES_CURRENT[self.mode] else "teleop_no_current"
         args = [sys.executable, "-m", "app.cli", "train", "--data", *map(str, episodes)]
         args += ["--layout", layout, "--out", str(out), "--preset", "quick", "--epochs", str(self.epochs)]
-        return args + ["--threads", str(self.threads), "--no-progress"]
+        return args + ["--threads", str(self.threads), "--no-progress", *self.extra_args]
 
     def start(self, episodes: list[Path]) -> Path:
         if self.running:
             raise RetrainError("a retraining run is already going")
-        episodes = [Path(p) for p in episodes if Path(p).exists()]
+        episodes = [Path(p).resolve() for p in episodes if Path(p).exists()]
         if not episodes:
             raise RetrainError("no kept episodes in this session to train on; record and keep some first")
-        self.run_dir = self.root / time.strftime("%Y%m%d-%H%M%S")
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        run_dir, k = self.root.resolve() / stamp, 1
+        while run_dir.exists():  # two runs within a second: never mix their files
+            k += 1
+            run_dir = self.root.resolve() / f"{stamp}-{k}"
+        run_dir.mkdir(parents=True)
+        self.run_dir = run_dir
         self.checkpoint = None
         self._log = open(self.run_dir / "train.log", "w")  # noqa: SIM115 (closed when the run ends)
         self.proc = subprocess.Popen(
-            self.command(episodes, self.run_dir), stdout=self._log, stderr=subprocess.STDOUT, cwd=Path.cwd()
+            self.command(episodes, self.run_dir), stdout=self._log, stderr=subprocess.STDOUT, cwd=ROOT
         )
         self._message = f"training on {len(episodes)} episodes..."
         return self.run_dir
