@@ -28,6 +28,7 @@ class Job:
     seed: int
     scene_target: str  # "module:Class" from scenes.SCENES, so workers resolve the same class
     operator: str
+    scene_kwargs: tuple[tuple[str, object], ...] = ()  # extra scene constructor arguments (eval)
 
     @property
     def name(self) -> str:
@@ -112,9 +113,10 @@ def _run_job(job: Job) -> dict:
     result = {"task": job.task, "object": job.object, "seed": job.seed, "error": None}
     try:
         SCENES.setdefault(job.task, job.scene_target)
-        key = (job.task, job.object)
+        key = (job.task, job.object, job.scene_kwargs)
         if key not in _WORKER["scenes"]:
             kwargs = {"object": job.object} if job.object else {}
+            kwargs.update(dict(job.scene_kwargs))
             scene = make_scene(job.task, seed=job.seed, **kwargs)
             _WORKER["scenes"][key] = (scene, make_operator(job.operator, scene))
         scene, operator = _WORKER["scenes"][key]

@@ -54,7 +54,9 @@ class Sizes:
     train_preset: str = "quick"
     epochs: int | None = None  # None: the preset's
     model_scale: Literal["paper", "tiny"] = "paper"
-    calibration_trials: int | None = None  # per finger; None: calibrate's default
+    # press trials per finger; None: calibrate's default. calibrate holds out whole trials at random,
+    # so very few (< ~6) can leave a finger without test trials.
+    calibration_trials: int | None = None
 
 
 SIZES: dict[str, Sizes] = {
@@ -211,11 +213,20 @@ def _dataset_jobs(name: str, sizes: Sizes, seed: int):
         plan = [("card_pick", None, sizes.card_demos)]
     else:
         raise EvalError(f"unknown dataset {name!r}")
+    # the paper pours about 250 g at a near-constant rate for the training demos
+    kwargs = (("load_g", float(TRAIN_LOAD_G)), ("random_rate", False)) if name == "bottle" else ()
     jobs, s = [], base
     for task, obj, count in plan:
         for _ in range(count):
             jobs.append(
-                Job(task=task, object=obj, seed=s, scene_target=SCENES[task], operator="demonstrator")
+                Job(
+                    task=task,
+                    object=obj,
+                    seed=s,
+                    scene_target=SCENES[task],
+                    operator="demonstrator",
+                    scene_kwargs=kwargs,
+                )
             )
             s += 1
     return jobs

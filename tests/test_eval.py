@@ -195,6 +195,13 @@ def test_plan_covers_every_condition_with_paired_seeds():
     assert len({j.key for j in jobs}) == len(jobs)
     with pytest.raises(E.EvalError, match="unknown experiment"):
         E.main(E.Config(only=("juggling",)))
+    # training demos: the bottle is filled at a near-constant rate to 250 g, as in the paper
+    bottle_demos = E._dataset_jobs("bottle", cfg.sizes, 0)
+    assert len(bottle_demos) == cfg.sizes.bottle_demos
+    assert all(dict(j.scene_kwargs) == {"load_g": 250.0, "random_rate": False} for j in bottle_demos)
+    grasp_demos = E._dataset_jobs("grasp", cfg.sizes, 0)
+    assert len(grasp_demos) == 10 * cfg.sizes.grasp_per_object + cfg.sizes.free_space
+    assert not {j.seed for j in grasp_demos} & {j.seed for j in jobs}  # demo seeds never test seeds
 
 
 @pytest.mark.slow
