@@ -30,12 +30,13 @@ import numpy as np
 from hands.models import PALM_BODY, WRIST_TARGET
 from scenes.base import Operator, Scene
 from scenes.objects import get_object
-from scenes.operators import ForceClosure, Phase, PhaseOperator, Synergy, leap_wrap_synergy
+from scenes.operators import ForceClosure, Phase, PhaseOperator, Synergy, VisualClosure, leap_wrap_synergy
 from scenes.scene_utils import (
     HandObjectScene,
     PlacedObject,
     add_object,
     quat_from_axis_angle,
+    quat_to_mat,
     yaw_quat,
 )
 
@@ -260,6 +261,26 @@ class LoadForceClosure(ForceClosure):
         self.base = target
 
 
+class BottleVisualClosure(VisualClosure):
+    """Novice / skilled closure: the fingers are visibly clear of the bottle until the closure
+    reaches `clear_until`, so the servo's tracking lag before that is not taken for contact; past
+    the seen contact they close a firm `hold_margin` plus their own overshoot."""
+
+    clear_until = 0.6  # closure units
+    hold_margin = 0.3  # closure units past the seen contact that any operator adds on a bottle
+
+    def update(self, scene, view, dt):
+        if self.goal is None and self.s < self.clear_until:
+            self.t += dt
+            self.s += self.p["close_rate"] * dt
+            return self.s
+        fresh = self.goal is None
+        s = super().update(scene, view, dt)
+        if fresh and self.goal is not None:
+            self.goal += self.hold_margin
+        return s
+
+
 class BottleOperator(PhaseOperator):
     """Slide the open hand beside the bottle, close round it, lift a little, hold while it fills."""
 
@@ -273,6 +294,26 @@ class BottleOperator(PhaseOperator):
         self._planned = False
         if self.privileged:
             self.closure = LoadForceClosure(self.synergy, self.p, self.dt)
+        else:
+            self.closure = BottleVisualClosure(self.synergy, self.p, self.dt)
+
+    def _watch_slip(self, scene, view: dict, ph: Phase) -> None:
+        """Evaluation operators judge slip by eye: the bottle sliding down through the grip (wrist y);
+        the wrap drawing the soft bottle toward the palm does not look like slip to them."""
+        if self.privileged or not ph.name.startswith("carry") or ph.obj is None:
+            super()._watch_slip(scene, view, ph)
+            return
+        rel = quat_to_mat(view["wrist_quat"]).T @ (np.asarray(view[f"{ph.obj}_pos"]) - view["wrist_pos"])
+        if self.hold_ref is None:
+            self.hold_ref = rel
+            return
+        if abs(rel[1] - self.hold_ref[1]) > self.SLIP_SEEN:
+            if self.slip_seen_at is None:
+                self.slip_seen_at = self.t
+            if self.t - self.slip_seen_at >= self.p["correct"]:
+                self.closure.tighten += 0.1
+                self.hold_ref = rel
+                self.slip_seen_at = None
 
     def plan(self, scene: BottleHoldScene, view: dict):
         if self._planned:

@@ -119,6 +119,16 @@ def test_bottle_mass_follows_the_pour():
     assert fixed.rate_gps == r0 == pytest.approx(150.0 / fixed.nominal_duration)
 
 
+def test_a_squeeze_that_ignores_the_load_fails_under_it():
+    """The novice (no force, no load adaptation) holds the empty bottle but loses the full one."""
+    kw = dict(duration_range=(3.0, 5.0), hold_after=1.5, time_limit=11.0)
+    empty, full = BottleHoldScene(load_g=0.0, **kw), BottleHoldScene(load_g=350.0, **kw)
+    run_episode(empty, "novice", 0)
+    run_episode(full, "novice", 0)
+    assert empty.metrics()["outcome"] == "stable"
+    assert full.metrics()["outcome"] in ("slipped", "fell") and full.metrics()["grasped"]
+
+
 def _abduction_shift(load_g: float) -> float:
     """The demonstrator grasps, firms up its grip and freezes the hand command; then `load_g` is
     poured in. Returns the signed change (mA, summed over the three fingers) of the abduction
