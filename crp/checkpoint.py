@@ -228,8 +228,9 @@ def check_checkpoint(
                 f"{i}: {a!r} vs {b!r}" for i, (a, b) in enumerate(zip(joints, ckpt.joint_names)) if a != b
             ]
             raise CheckpointMismatchError(
-                f"checkpoint {ckpt.path} joint order differs from hand {name!r}: expected {len(joints)} joints, "
-                f"found {len(ckpt.joint_names)}; first differences (expected vs found): {diff[:3]}"
+                f"checkpoint {ckpt.path} joint order differs from hand {name!r}: "
+                f"expected {len(joints)} joints, found {len(ckpt.joint_names)}; "
+                f"first differences (expected vs found): {diff[:3]}"
             )
     if expect_layout is not None and ckpt.layout != expect_layout:
         raise CheckpointMismatchError(

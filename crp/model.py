@@ -168,8 +168,15 @@ class CRPModel(nn.Module):
             else None
         )
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None) -> CRPOutput:
-        """obs (B, H, D); action (B, K, A) future chunk for the training posterior, or None (latent 0)."""
+    def forward(
+        self, obs: torch.Tensor, action: torch.Tensor | None = None, noise: torch.Tensor | None = None
+    ) -> CRPOutput:
+        """obs (B, H, D); action (B, K, A) future chunk for the training posterior, or None (latent 0).
+
+        noise (B, L): the reparameterization draw eta for training; None draws it from torch's
+        global RNG. Training passes it so that every torchrun rank uses the draws a single process
+        would have used for the same samples.
+        """
         cfg = self.cfg
         tracing = torch.jit.is_tracing()  # the runtime policy traces this path; shapes are fixed then
         if not tracing and (obs.dim() != 3 or obs.shape[1:] != (cfg.H, cfg.obs_dim)):
@@ -184,7 +191,16 @@ class CRPModel(nn.Module):
                     f"expected ({obs.shape[0]}, {cfg.K}, {cfg.act_dim})"
                 )
             mu, logvar = self.action_encoder(action, z)
-            style = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu) if self.training else mu
+            if self.training:
+                if noise is None:
+                    noise = torch.randn_like(mu)
+                elif not tracing and noise.shape != mu.shape:
+                    raise ValueError(
+                        f"CRPModel: noise has shape {tuple(noise.shape)}, expected {tuple(mu.shape)}"
+                    )
+                style = mu + torch.exp(0.5 * logvar) * noise
+            else:
+                style = mu
             style_tok = self.style_proj(style)
         else:
             mu = logvar = None

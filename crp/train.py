@@ -1,4 +1,5 @@
-"""`cat-studio train`: fit a CRP model on recorded episodes (paper appendix "Training Objective and Schedule").
+"""`cat-studio train`: fit a CRP model on recorded episodes (paper appendix "Training Objective and
+Schedule").
 
 Loss per batch (normalized units):
     L = L_ref + lambda_KL(e) * KL + lambda_cur * L_cur
@@ -24,9 +25,11 @@ Presets (`--preset`):
 Explicit `--epochs/--lr/--batch-size/--kl-anneal-epochs` override the preset.
 
 Scale-out: `torchrun --nproc_per_node N -m crp.train --data ...` runs DistributedDataParallel
-(gloo on CPU, NCCL on CUDA). `batch_size` is the global batch: each rank takes
-batch_size / N samples of the same DistributedSampler permutation, so the
-loss curve matches a single-process run. Rank 0 writes every file.
+(gloo on CPU, NCCL on CUDA). `batch_size` is the global batch: every rank draws the same
+seeded permutation and latent noise, takes a contiguous share of each global batch and
+weights its loss by its share, so the averaged gradient is the single-process one and the
+loss curve matches a single-process run (dropout masks are drawn per rank; with dropout 0 the
+runs agree up to float summation order). Rank 0 writes every file.
 """
 
 from __future__ import annotations
@@ -43,12 +46,10 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
-from torch.utils.data import DistributedSampler
 
 from crp.checkpoint import save_checkpoint, to_plain
 from crp.errors import TrainError
-from crp.model import CRPModel, ModelConfig, kl_divergence
+from crp.model import CRPModel, ModelConfig
 
 TRAIN_STATE = "train_state.pt"
 METRICS = "metrics.jsonl"
@@ -254,11 +255,22 @@ def _tensors(samples, device: torch.device) -> tuple[torch.Tensor, torch.Tensor,
 # --- one epoch -----------------------------------------------------------------------------------
 
 
-def _batch_losses(model, obs, action, current, use_current: bool):
-    out = model(obs, action)
-    ref = F.mse_loss(out.chunk, action)
-    kl = kl_divergence(out.mu, out.logvar)
-    cur = F.mse_loss(out.current_pred, current) if use_current else torch.zeros((), device=obs.device)
+def _epoch_generator(seed: int, epoch: int) -> torch.Generator:
+    """The epoch's shuffle and latent-noise stream: a CPU generator, so every rank and device draws alike."""
+    return torch.Generator().manual_seed(int(seed) * 100_003 + int(epoch))
+
+
+def _rank_slice(global_batch: int, d: _Dist) -> slice:
+    """This rank's contiguous share of a global batch (sizes differ by at most one)."""
+    return slice(global_batch * d.rank // d.world, global_batch * (d.rank + 1) // d.world)
+
+
+def _per_sample_losses(model, obs, action, current, noise, use_current: bool):
+    """(b,) chunk MSE, KL and current MSE per sample, so ranks can weight by their share."""
+    out = model(obs, action, noise)
+    ref = (out.chunk - action).pow(2).mean(dim=(1, 2))
+    kl = (-0.5 * (1 + out.logvar - out.mu.pow(2) - out.logvar.exp())).sum(dim=1)
+    cur = (out.current_pred - current).pow(2).mean(dim=1) if use_current else torch.zeros_like(ref)
     return ref, kl, cur
 
 
@@ -284,29 +296,54 @@ def _evaluate(model: CRPModel, data, d: _Dist, use_current: bool, batch: int = 1
     return {"eval_ref": ref / count, "eval_cur": cur / count if use_current else None}
 
 
-def _train_epoch(model, ddp_model, opt, data, sampler, per_rank_batch, lam_kl, cfg, use_current, d, bar):
+def _train_epoch(model, ddp_model, opt, data, global_batch, lam_kl, cfg, use_current, d, bar, epoch):
+    """One pass over the training split in the order a single process would take.
+
+    Every rank draws the same permutation and latent noise from `_epoch_generator`; a global batch
+    of `global_batch` samples is split into contiguous rank shares, and each rank's loss is its
+    per-sample sum times world / global_batch, so DDP's gradient average is the global batch mean
+    (uneven shares included). A trailing batch with fewer samples than ranks is skipped (world > 1 only).
+    """
     obs, action, current = data
-    idx_all = torch.tensor(list(iter(sampler)), dtype=torch.long, device=obs.device)
+    n, dev, latent = len(obs), obs.device, model.cfg.latent_dim
+    g = _epoch_generator(cfg.seed, epoch)
+    perm = torch.randperm(n, generator=g)
+    params = [p for p in model.parameters() if p.requires_grad]
     ddp_model.train()
-    sums = [0.0, 0.0, 0.0, 0.0, 0.0]  # loss, ref, kl, cur (batch-size weighted), count
-    for step, start in enumerate(range(0, len(idx_all), per_rank_batch)):
-        idx = idx_all[start : start + per_rank_batch]
-        ref, kl, cur = _batch_losses(ddp_model, obs[idx], action[idx], current[idx], use_current)
-        loss = ref + lam_kl * kl + cfg.current_weight * cur
-        if not torch.isfinite(loss):
-            raise TrainError(f"loss became non-finite at step {step}: ref {ref.item()}, kl {kl.item()}")
+    sums = torch.zeros(5, dtype=torch.float64, device=dev)  # loss, ref, kl, cur (sample sums), count
+    for step, start in enumerate(range(0, n, global_batch)):
+        gidx = perm[start : start + global_batch]
+        gb = len(gidx)
+        noise_all = torch.randn(gb, latent, generator=g)
+        if gb < d.world:
+            break
+        share = _rank_slice(gb, d)
+        idx = gidx[share].to(dev, non_blocking=True)
+        noise = noise_all[share].to(dev, non_blocking=True)
+        ref, kl, cur = _per_sample_losses(ddp_model, obs[idx], action[idx], current[idx], noise, use_current)
+        per_sample = ref + lam_kl * kl + cfg.current_weight * cur
+        loss = per_sample.sum() * (d.world / gb)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        # After DDP's all-reduce every rank holds the same gradients, so all ranks stop together.
+        gnorm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+        if not torch.isfinite(gnorm):
+            raise TrainError(
+                f"loss became non-finite at epoch {epoch} step {step}: rank {d.rank} ref "
+                f"{ref.mean().item()}, kl {kl.mean().item()}, cur {cur.mean().item()}, "
+                f"grad norm {gnorm.item()}"
+            )
         opt.step()
-        b = len(idx)
-        for i, v in enumerate((loss, ref, kl, cur)):
-            sums[i] += v.item() * b
-        sums[4] += b
+        with torch.no_grad():
+            sums += torch.stack(
+                [per_sample.sum(), ref.sum(), kl.sum(), cur.sum(), torch.tensor(float(len(idx)), device=dev)]
+            ).double()
         if bar is not None:
-            bar.update(b * d.world)
+            bar.update(gb)
             if step % 10 == 0:
-                bar.set_postfix(loss=f"{sums[0] / sums[4]:.4f}", ref=f"{sums[1] / sums[4]:.4f}")
-    loss, ref, kl, cur, count = _all_sum(sums, d)
+                s = sums.tolist()
+                bar.set_postfix(loss=f"{s[0] / s[4]:.4f}", ref=f"{s[1] / s[4]:.4f}")
+    loss, ref, kl, cur, count = _all_sum(sums.tolist(), d)
     return {
         "train_loss": loss / count,
         "train_ref": ref / count,
@@ -395,8 +432,8 @@ def train(cfg: Config, dataset=None) -> TrainResult:
 
 
 def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
-    if hp.batch_size % d.world:
-        raise TrainError(f"batch_size {hp.batch_size} is not divisible by the {d.world} torchrun ranks")
+    if hp.batch_size < d.world:
+        raise TrainError(f"batch_size {hp.batch_size} is smaller than the {d.world} torchrun ranks")
     out = Path(cfg.out)
     if d.main and not cfg.resume and (out / METRICS).exists():
         raise TrainError(f"{out} already holds a run ({METRICS}); pass --resume or choose another --out")
@@ -435,10 +472,7 @@ def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
         )
     train_data = _tensors(ds.train, d.device)
     eval_data = _tensors(ds.eval, d.device)
-    sampler = DistributedSampler(
-        range(len(train_data[0])), num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed
-    )
-    per_rank_batch = hp.batch_size // d.world
+    n_train = len(train_data[0])
     meta = _ckpt_meta(ds)
     train_cfg = {**dataclasses.asdict(cfg), "resolved": dataclasses.asdict(hp), "world_size": d.world}
     initial = _evaluate(model, eval_data, d, use_current) if start == 0 else {}
@@ -449,17 +483,16 @@ def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
     if d.main and cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=(hp.epochs - start) * len(sampler) * d.world, unit="sample", dynamic_ncols=True)
+        bar = tqdm(total=(hp.epochs - start) * n_train, unit="sample", dynamic_ncols=True)
     try:
         for epoch in range(start, hp.epochs):
             t0 = time.perf_counter()
-            sampler.set_epoch(epoch)
             lam_kl = kl_weight_at(epoch, cfg.kl_weight, hp.kl_anneal_epochs)
             if bar is not None:
                 bar.set_description(f"epoch {epoch + 1}/{hp.epochs}")
             row = {"epoch": epoch}
             row |= _train_epoch(
-                model, ddp_model, opt, train_data, sampler, per_rank_batch, lam_kl, cfg, use_current, d, bar
+                model, ddp_model, opt, train_data, hp.batch_size, lam_kl, cfg, use_current, d, bar, epoch
             )
             train_seconds = time.perf_counter() - t0
             row |= _evaluate(model, eval_data, d, use_current)
@@ -467,7 +500,7 @@ def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
                 "kl_weight": lam_kl,
                 "lr": hp.lr,
                 "seconds": time.perf_counter() - t0,
-                "samples_per_s": len(sampler) * d.world / train_seconds,
+                "samples_per_s": n_train / train_seconds,
             }
             improved = row["eval_ref"] < best["eval_ref"]
             row["best"] = improved
