@@ -56,6 +56,7 @@ class Emulator:
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(timeout=10)
+        self.proc.stdout.close()
 
 
 @pytest.fixture
