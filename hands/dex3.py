@@ -1,4 +1,4 @@
-"""Unitree Dex3-1 over DDS (CycloneDDS): `Dex3Hand(config=Dex3Config(side="left", iface="eth0"))`.
+"""Unitree Dex3-1 over DDS (CycloneDDS): `Dex3Hand(spec, iface="eth0")` or `Dex3Hand(config=Dex3Config(...))`.
 
 Publishes `HandCmd_` on rt/dex3/<side>/cmd and reads `HandState_` from
 rt/dex3/<side>/state (types in `hands.dex3_types`, wire-compatible with
@@ -9,6 +9,8 @@ Unitree SDK2). Motor i is joint i of the spec (thumb_0 .. index_1).
   byte id | status 0x01 << 4 with the timeout bit clear;
 - targets are clipped to the limits *as float32*, so the value on the wire
   never rounds outside a limit;
+- states are taken by a DDS listener as they arrive (age = time since
+  arrival, stamp = arrival time, time.monotonic());
 - `read()` returns the newest state; one older than `stale_after_s` counts
   in stats['stale_reads'], none for `lost_after_s` raises HandError and
   holds the hand (the last safe target is sent once more, then command()
