@@ -1,0 +1,264 @@
+"""`cup_stack` (LEAP): four foam cups; pick each and stack it on the first one.
+
+Layout: the base cup stands on a coaster (a low, narrow stand) at the origin; the
+other three stand on thin posts in a row along world y (the posts, like the grasp
+scene's pedestals, let the LEAP thumb, which hangs ~12.5 cm under the wrist, clear the
+table). The operator moves the 6-DoF wrist and the hand: pick a cup, lift it above the
+stack, lower it onto the top cup, open, retreat, next cup.
+
+Everything in `metrics()` comes from simulation state:
+  n_stacked:        cups in the tower on the coaster (the base counts), each resting
+                    within XY_TOL of the base axis at its level and not touched by the hand
+  success:          n_stacked == n_cups
+  time_s:           first time the tower was complete and released, else the time at the end
+  n_deformed:       cups with a permanent set (scene_utils.Deformation); `deformed`: any
+  n_grasp_failures: transports that ended in a drop (a lifted cup lost the hand away from the
+                    stack) or a slip (it moved > SLIP_TOL in the wrist frame while carried);
+                    `grasp_failure`: any
+Done at success (after SETTLE s) or at `time_limit`.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from scenes.base import Scene
+from scenes.grasp import (
+    DigitForceClosure,
+    digit_synergy,
+    pedestal_height,
+    pick_phases,
+    top_grasp_wrist,
+)
+from scenes.objects import get_object
+from scenes.operators import Phase, PhaseOperator, Synergy
+from scenes.scene_utils import HandObjectScene, PlacedObject, add_object, yaw_quat
+
+N_CUPS = 4
+CUP = "foam_cup"
+ROW_Y = (0.0, 0.13, 0.26, -0.13)  # m, world y of the cups' start positions (base first)
+POST_RADIUS = 0.015  # m, the other cups' posts
+COASTER_RADIUS = 0.03  # m, the base cup's stand (narrower than the cup: the thumb clears it)
+XY_TOL = 0.02  # m, a stacked cup's axis within this of the base's axis
+Z_TOL = 0.012  # m, and its centre within this of its level
+SLIP_TOL = 0.015  # m
+LIFTED = 0.02  # m above its start: the cup is in transport
+SETTLE = 0.5  # s the complete tower must stand released before `done`
+TOUCH_GRACE = 0.2  # s
+
+
+class CupStackScene(HandObjectScene, Scene):
+    """Four foam cups; stack them on the first (base) cup."""
+
+    name = "cup_stack"
+    hand_name = "leap"
+    time_limit = 60.0
+    object_name = CUP
+
+    def __init__(self, physics_hz: float = 600.0, noise: bool = True):
+        self.cup = get_object(CUP)
+        self.names = [f"cup{i}" for i in range(N_CUPS)]
+        self.stand_h = pedestal_height(self.cup)
+        self._build(physics_hz=physics_hz, noise=noise)
+        self.stand_ids = [
+            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"stand{i}") for i in range(N_CUPS)
+        ]
+
+    # --- building ---------------------------------------------------------------
+    def _add_objects(self, mjspec) -> list[PlacedObject]:
+        placed = []
+        hh = self.cup.half_height
+        for i, name in enumerate(self.names):
+            radius = COASTER_RADIUS if i == 0 else POST_RADIUS
+            mjspec.worldbody.add_geom(
+                name=f"stand{i}",
+                type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                size=[radius, self.stand_h / 2, 0],
+                pos=[0, ROW_Y[i], self.stand_h / 2],
+                rgba=[0.3, 0.55, 0.3, 1.0] if i == 0 else [0.5, 0.5, 0.55, 1.0],
+                friction=[0.8, 0.005, 0.0001],
+            )
+            placed.append(
+                add_object(
+                    mjspec, self.cup, name, [0, ROW_Y[i], self.stand_h + hh], physics_hz=self.physics_hz
+                )
+            )
+        return placed
+
+    def _place(self, rng: np.random.Generator) -> None:
+        hh = self.cup.half_height
+        self.start = {}
+        for i, name in enumerate(self.names):
+            xy = np.array([0.0, ROW_Y[i]]) + rng.uniform(-0.01, 0.01, 2)
+            self.model.geom_pos[self.stand_ids[i]] = [xy[0], xy[1], self.stand_h / 2]
+            pos = np.array([xy[0], xy[1], self.stand_h + hh + 0.0005])
+            self.objects[name].set_pose(self.data, pos, yaw_quat(rng.uniform(-np.pi, np.pi)))
+            self.start[name] = pos
+        self.touch_age = {n: 1e9 for n in self.names}
+        self.carry = {n: None for n in self.names}  # wrist-frame position at pickup while carried
+        self.failed = {n: 0 for n in self.names}
+        self.armed = {n: True for n in self.names}
+        self.n_grasp_failures = 0
+        self.stacked_since = None
+        self.completed_at = None
+        self.n_stacked = 1
+
+    # --- bookkeeping from sim state ---------------------------------------------------
+    def level_z(self, k: int) -> float:
+        """m, world z of the centre of a cup at tower level k (0 = base)."""
+        return float(self.start[self.names[0]][2] + 2 * self.cup.half_height * k)
+
+    def _tower(self) -> int:
+        base = self.objects[self.names[0]].pos(self.data)
+        if np.linalg.norm(base[:2] - self.start[self.names[0]][:2]) > XY_TOL:
+            return 0
+        count, level = 1, 1
+        rest = [n for n in self.names[1:]]
+        while rest:
+            hit = None
+            for n in rest:
+                p = self.objects[n].pos(self.data)
+                ok_xy = np.linalg.norm(p[:2] - base[:2]) <= XY_TOL
+                ok_z = abs(p[2] - (base[2] + 2 * self.cup.half_height * level)) <= Z_TOL
+                if ok_xy and ok_z and self.touch_age[n] > TOUCH_GRACE:
+                    hit = n
+                    break
+            if hit is None:
+                break
+            rest.remove(hit)
+            count += 1
+            level += 1
+        return count
+
+    def _update(self) -> None:
+        self._check_finite()
+        for n in self.names:
+            self.touch_age[n] = 0.0 if self.in_hand(n) else self.touch_age[n] + self.hand.dt
+            p = self.objects[n].pos(self.data)
+            lifted = p[2] > self.start[n][2] + LIFTED
+            near_stack = np.linalg.norm(p[:2] - self.start[self.names[0]][:2]) <= 2 * XY_TOL
+            if self.touch_age[n] > TOUCH_GRACE:
+                self.armed[n] = True  # the hand let go: the next lift is a new transport
+            if self.carry[n] is None:
+                if lifted and self.touch_age[n] == 0.0 and self.armed[n]:
+                    self.carry[n] = self.in_wrist_frame(n)
+                    self.armed[n] = False
+                continue
+            # in transport: a drop (hand lost away from the stack) or a slip ends it as a failure
+            dropped = self.touch_age[n] > TOUCH_GRACE and not near_stack
+            slipped = np.linalg.norm(self.in_wrist_frame(n) - self.carry[n]) > SLIP_TOL and not near_stack
+            if dropped or slipped:
+                self.n_grasp_failures += 1
+                self.failed[n] += 1
+                self.carry[n] = None
+            elif self.touch_age[n] > TOUCH_GRACE:  # released at the stack: transport over
+                self.carry[n] = None
+        self.n_stacked = self._tower()
+        if self.n_stacked == N_CUPS:
+            if self.stacked_since is None:
+                self.stacked_since = self.time
+            if self.completed_at is None and self.time - self.stacked_since >= SETTLE:
+                self.completed_at = self.stacked_since
+        else:
+            self.stacked_since = None
+
+    def _finished(self) -> bool:
+        return self.completed_at is not None
+
+    def metrics(self) -> dict:
+        n_def = sum(int(self.deformation[n].deformed) for n in self.names)
+        success = self.completed_at is not None
+        return {
+            "success": bool(success),
+            "time_s": float(self.completed_at if success else self.time),
+            "n_cups": N_CUPS,
+            "n_stacked": int(self.n_stacked),
+            "n_deformed": int(n_def),
+            "deformed": bool(n_def > 0),
+            "n_grasp_failures": int(self.n_grasp_failures),
+            "grasp_failure": bool(self.n_grasp_failures > 0),
+            "deformation_mm": [1000.0 * self.deformation[n].set for n in self.names],
+        }
+
+    def goal_pose(self) -> np.ndarray:
+        return self.objects[self.names[0]].pose9(self.data)
+
+
+# --- operators -----------------------------------------------------------------------
+def visible_tower(scene: CupStackScene, view: dict) -> int:
+    """(cups a person sees standing in the tower, base included; the top cup's position (3,) m)."""
+    base = np.asarray(view[f"{scene.names[0]}_pos"])
+    count, top = 1, base
+    for k in range(1, N_CUPS):
+        z = base[2] + 2 * scene.cup.half_height * k
+        hits = [
+            np.asarray(view[f"{n}_pos"])
+            for n in scene.names[1:]
+            if np.linalg.norm(np.asarray(view[f"{n}_pos"])[:2] - base[:2]) <= XY_TOL
+            and abs(float(view[f"{n}_pos"][2]) - z) <= Z_TOL
+        ]
+        if not hits:
+            break
+        count, top = count + 1, hits[0]
+    return count, top
+
+
+class StackOperator(PhaseOperator):
+    """Pick cups 1..3 in turn, lift above the tower, lower onto it, open, retreat."""
+
+    CLEAR = 0.03  # m, carried cup's bottom above the tower's top while moving over
+    BACK = 0.03  # m, wrist backs off along its -x after releasing
+
+    def back(self, yaw: float) -> np.ndarray:
+        return -self.BACK * np.array([np.cos(yaw), np.sin(yaw), 0.0])
+
+    def setup(self, scene) -> None:
+        super().setup(scene)
+        self.next_cup = 1
+
+    def plan(self, scene: CupStackScene, view: dict) -> list[Phase] | None:
+        if self.next_cup >= N_CUPS:
+            return None
+        name = scene.names[self.next_cup]
+        self.next_cup += 1
+        cup = scene.cup
+        pos = np.asarray(view[f"{name}_pos"])
+        _, top = visible_tower(scene, view)  # this cup goes on top of what stands there
+        yaw = float(self.rng.uniform(-0.15, 0.15))
+        target = np.array([top[0], top[1], top[2] + 2 * cup.half_height])
+        over = target + [0, 0, self.CLEAR + 0.005]
+        lift = float(over[2] - pos[2])
+        phases = pick_phases(name, cup, pos, yaw, lift)
+        w_over, quat = top_grasp_wrist(over, cup, yaw)
+        w_place, _ = top_grasp_wrist(target + [0, 0, 0.004], cup, yaw)
+        return phases + [
+            Phase("carry_move", 1.8, w_over, quat, hand="hold", obj=name),
+            Phase("carry_lower", 1.2, w_place, quat, hand="hold", obj=name),
+            Phase("release", 1.6, w_place, quat, hand="open", obj=name),
+            Phase("retreat", 0.6, w_place + [0, 0, 0.02], quat, hand="pre"),
+            Phase("retreat_up", 1.0, w_place + self.back(yaw) + [0, 0, 0.16], quat, hand="pre"),
+        ]
+
+
+class StackDemonstrator(StackOperator):
+    name = "demonstrator"
+
+    def make_synergy(self, scene) -> Synergy:
+        return digit_synergy(scene.hand.spec)
+
+    def setup(self, scene) -> None:
+        super().setup(scene)
+        self.closure = DigitForceClosure(self.synergy, self.p, self.dt)
+        self.closure.cap = 0.7 * scene.cup.yield_force
+
+
+class StackNovice(StackOperator):
+    name = "novice"
+
+
+class StackSkilled(StackOperator):
+    name = "skilled"
+
+
+OPERATORS = {"demonstrator": StackDemonstrator, "novice": StackNovice, "skilled": StackSkilled}

@@ -1,0 +1,179 @@
+"""LEAP scenes (grasp, free_space, cup_stack) and their scripted operators, in simulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.rollout import run_episode
+from scenes import make_operator, make_scene
+from scenes.base import SceneCommand
+from scenes.scene_utils import RED
+
+CUP_STACK_KEYS = {
+    "success",
+    "time_s",
+    "n_cups",
+    "n_deformed",
+    "deformed",
+    "n_grasp_failures",
+    "grasp_failure",
+    "n_stacked",
+}
+
+
+def random_commands(scene, seconds: float, seed: int) -> None:
+    """Drive `scene` with random joint targets and wrist jitter for `seconds` of sim time."""
+    rng = np.random.default_rng(seed)
+    spec = scene.hand.spec
+    lo, hi = spec.lower_array, spec.upper_array
+    pos0, quat0 = scene.hand.wrist_target()
+    q = np.asarray(spec.open_pose, dtype=np.float64)
+    for k in range(int(round(seconds * spec.control_hz))):
+        if k % 10 == 0:
+            q = rng.uniform(lo, hi)
+        wrist = pos0 + rng.uniform([-0.08, -0.08, -0.15], [0.08, 0.08, 0.05])
+        scene.step(SceneCommand(q_ref=q, wrist_pos=wrist, wrist_quat=quat0))
+
+
+@pytest.mark.parametrize(
+    "task,kwargs",
+    [
+        ("grasp", {"object": "foam_cup"}),
+        ("grasp", {"object": "steel_ruler"}),
+        ("free_space", {}),
+        ("cup_stack", {}),
+    ],
+)
+def test_scene_simulates_10s_stably_under_random_commands(task, kwargs):
+    scene = make_scene(task, 3, **kwargs)
+    random_commands(scene, 10.0, seed=3)
+    assert np.all(np.isfinite(scene.data.qpos)) and np.all(np.isfinite(scene.data.qvel))
+    assert np.abs(scene.data.qvel).max() < 1e3  # no blow-up
+    metrics = scene.metrics()
+    assert isinstance(metrics["success"], bool)
+    if task == "cup_stack":
+        assert CUP_STACK_KEYS <= set(metrics)
+
+
+# 10 seeds on 3 objects here (a fragile small one, a heavy one, a tall one) to keep the suite
+# fast; benchmarks/bench_scenes.py measures all ten objects over 20 seeds.
+@pytest.mark.parametrize("obj", ["grape", "apple", "water_sprayer_2"])
+def test_grasp_demonstrator_lifts_objects(obj):
+    scene = make_scene("grasp", 0, object=obj)
+    op = make_operator("demonstrator", scene)
+    results = [run_episode(scene, op, seed=s) for s in range(10)]
+    wins = sum(bool(r["success"]) for r in results)
+    assert wins >= 9, [r["metrics"] for r in results if not r["success"]]
+    assert not any(r["metrics"]["deformed"] for r in results)
+    assert all(abs(r["duration_s"] - 10.0) < 1.0 or r["success"] for r in results)
+
+
+def test_novice_deforms_foam_cups_demonstrator_does_not():
+    scene = make_scene("grasp", 0, object="foam_cup")
+    share = {}
+    for kind in ("novice", "demonstrator"):
+        op = make_operator(kind, scene)
+        share[kind] = np.mean([run_episode(scene, op, seed=s)["metrics"]["deformed"] for s in range(6)])
+    assert share["novice"] >= 0.5, share
+    assert share["demonstrator"] <= 1 / 6, share
+
+
+def test_fragile_deformation_is_visible_and_permanent():
+    scene = make_scene("grasp", 0, object="foam_cup")
+    op = make_operator("novice", scene)
+    for seed in range(6):
+        r = run_episode(scene, op, seed=seed)
+        if r["metrics"]["deformed"]:
+            break
+    else:
+        pytest.fail("the novice never deformed the foam cup in 6 episodes")
+    d = scene.deformation["foam_cup"]
+    b = scene.bound
+    assert r["metrics"]["deformation_mm"] == pytest.approx(1000 * d.set)
+    # the pads' spring rest moved inward by the permanent set, and the cup turned toward red
+    np.testing.assert_allclose(scene.model.qpos_spring[b.pad_qpos], -d.set)
+    rgba = scene.model.geom_rgba[b.geoms]
+    assert np.all(np.linalg.norm(rgba - RED, axis=1) < np.linalg.norm(d.base_rgba - RED, axis=1))
+    scene.reset(0)  # a new episode starts with an intact cup
+    assert not scene.deformation["foam_cup"].deformed
+    np.testing.assert_allclose(scene.model.geom_rgba[b.geoms], d.base_rgba)
+
+
+def press_slope(obj: str) -> float:
+    """mA/rad: index MCP current vs measured position while pressing deeper into a held object."""
+    scene = make_scene("grasp", 0, object=obj, noise=False)
+    op = make_operator("demonstrator", scene)
+    op.reset(scene, 0)
+    spec = scene.hand.spec
+    cmd = None
+    for _ in range(int(6.0 * spec.control_hz)):
+        cmd = op.act(scene)
+        scene.step(SceneCommand(spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
+        if op.impl.phase is not None and op.impl.phase.name == "carry_lift":
+            break
+    else:
+        raise AssertionError(f"{obj}: the demonstrator never settled its grasp")
+    j = spec.joint_index("index_mcp_fwd")
+    qs, currents = [], []
+    for k in range(5):
+        q = np.asarray(cmd.q_cmd, dtype=np.float64).copy()
+        q[j] += 0.04 * k
+        samples = []
+        for t in range(12):
+            scene.step(SceneCommand(spec.clip(q), cmd.wrist_pos, cmd.wrist_quat))
+            if t >= 8:
+                st = scene.hand.read()
+                samples.append((st.q[j], st.current[j]))
+        qs.append(np.mean([s[0] for s in samples]))
+        currents.append(np.mean([s[1] for s in samples]))
+    return float(np.polyfit(qs, currents, 1)[0])
+
+
+def test_measured_current_position_slopes_order_as_stiffness():
+    objs = ["foam_cup", "water_sprayer_1", "steel_ruler"]  # 150, 800 N/m, rigid
+    slopes = [press_slope(o) for o in objs]
+    assert slopes[0] < slopes[1] < slopes[2], dict(zip(objs, slopes))
+
+
+def test_grasp_success_comes_from_sim_state_not_intent():
+    """The demonstrator runs its full script, but the object is too heavy to lift: no success."""
+    scene = make_scene("grasp", 0, object="apple")
+    op = make_operator("demonstrator", scene)
+    scene.bound.set_core_mass(scene.model, 20.0)
+    r = run_episode(scene, op, seed=0)
+    assert r["success"] is False
+    assert r["metrics"]["lift_height_m"] < 0.02
+    assert r["duration_s"] >= scene.time_limit - 1e-6
+
+
+def test_cup_stack_metrics_from_sim_state():
+    scene = make_scene("cup_stack", 0)
+    m = scene.metrics()
+    assert CUP_STACK_KEYS <= set(m)
+    assert m["n_cups"] == 4 and m["n_stacked"] == 1 and not m["success"]
+    _, quat = scene.hand.wrist_target()
+    away = np.array([0.0, -0.45, 0.3])  # the open hand's thumb sticks out sideways: keep clear
+    hold = SceneCommand(np.asarray(scene.hand.spec.open_pose, float), away, quat)
+    for _ in range(15):
+        scene.step(hold)
+    # put the cups on the tower by hand (teleport): the scene must see a complete stack
+    base = scene.objects["cup0"].pos(scene.data)
+    for k, name in enumerate(scene.names[1:], start=1):
+        scene.objects[name].set_pose(scene.data, base + [0, 0, 2 * scene.cup.half_height * k + 0.001])
+    for _ in range(30):
+        scene.step(hold)
+    m = scene.metrics()
+    assert m["n_stacked"] == 4 and m["success"] and scene.done
+    assert m["n_deformed"] == 0 and m["n_grasp_failures"] == 0
+
+
+def test_cup_stack_operators_exist_and_run():
+    scene = make_scene("cup_stack", 0)
+    for kind in ("demonstrator", "novice", "skilled"):
+        op = make_operator(kind, scene)
+        op.reset(scene, 1)
+        for _ in range(60):
+            cmd = op.act(scene)
+            scene.step(SceneCommand(scene.hand.spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
+        assert np.all(np.isfinite(scene.data.qpos))
