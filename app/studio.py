@@ -42,8 +42,8 @@ class Config:
     """which hand"""
     task: str = "grasp"
     """sim task scene (scenes.SCENES)"""
-    object: str | None = "foam_cup"
-    """object of the task, where the task takes one"""
+    object: str | None = None
+    """object of the task, where the task takes one (None: the task's default, foam_cup for grasp)"""
     backend: Literal["sim", "leap", "dex3"] = "sim"
     """sim, or a real hand"""
     port: str = "/dev/ttyUSB0"
@@ -98,6 +98,26 @@ def find_checkpoints(folder: Path, spec: HandSpec) -> dict[str, list[Path]]:
     return out
 
 
+def scene_kwargs(cfg: Config) -> dict:
+    """Constructor arguments of the task scene: the hand and the object, where the scene takes them."""
+    import inspect
+
+    from scenes import scene_class
+
+    try:
+        params = inspect.signature(scene_class(cfg.task).__init__).parameters
+    except CatStudioError as exc:
+        raise StudioError(str(exc)) from None
+    kwargs = {}
+    if "hand" in params:
+        kwargs["hand"] = hand_name(cfg)
+    if cfg.object is not None:
+        if "object" not in params:
+            raise StudioError(f"task {cfg.task!r} takes no --object (got {cfg.object!r})")
+        kwargs["object"] = cfg.object
+    return kwargs
+
+
 def _real_hand(cfg: Config, spec: HandSpec):
     try:
         if cfg.backend == "leap":
@@ -132,8 +152,7 @@ class Studio:
             if cfg.backend == "sim":
                 from scenes import make_scene
 
-                kwargs = {"object": cfg.object} if cfg.object else {}
-                self.scene = make_scene(cfg.task, seed=cfg.seed, **kwargs)
+                self.scene = make_scene(cfg.task, seed=cfg.seed, **scene_kwargs(cfg))
                 hand = self.scene.hand
                 if hand.spec.name != self.spec.name:
                     raise StudioError(f"task {cfg.task!r} uses hand {hand.spec.name}, not {self.spec.name}")
@@ -176,12 +195,18 @@ class Studio:
         return EpisodeMeta.for_hand(
             self.spec,
             task=self.cfg.task if self.scene is not None else "",
-            object=(self.cfg.object or "") if self.scene is not None else "",
+            object=self._object_name(),
             operator="human",
             seed=self.cfg.seed,
             assist_mode=self.loop.mode,
             checkpoint=getattr(assist, "checkpoint", None) or "",
         )
+
+    def _object_name(self) -> str:
+        if self.scene is None:
+            return ""
+        obj = getattr(self.scene, "obj", None)
+        return self.cfg.object or getattr(obj, "name", "") or ""
 
     def _ik(self):
         try:

@@ -157,8 +157,11 @@ class StudioUI:
             self.assist = gui.add_dropdown("Assist", MODES, initial_value=RETARGETING)
             self.assist.on_update(self._on_assist)
             self.ckpt: dict[str, object] = {}
+            self._ckpt_paths: dict[str, dict[str, Path]] = {}  # mode -> shown name -> file
             for mode in MODE_USES_CURRENT:
-                names = [str(p) for p in self.ctx.checkpoints.get(mode, [])]
+                paths = {p.name: Path(p) for p in self.ctx.checkpoints.get(mode, [])}
+                self._ckpt_paths[mode] = paths
+                names = list(paths)
                 dd = gui.add_dropdown(
                     f"{mode} checkpoint", names or [NO_CHECKPOINT], disabled=not names, initial_value=None
                 )
@@ -301,7 +304,10 @@ class StudioUI:
         dd = self.ckpt[mode]
         if dd.disabled or dd.value == NO_CHECKPOINT:
             raise RuntimeError(f"no checkpoint for {mode!r} ({self.spec.name})")
-        self.loop.set_assist(mode, load_crp_assist(Path(dd.value), mode, self.spec))
+        path = self._ckpt_paths[mode].get(dd.value)
+        if path is None:
+            raise RuntimeError(f"checkpoint {dd.value!r} is not one of those listed for {mode!r}")
+        self.loop.set_assist(mode, load_crp_assist(path, mode, self.spec))
 
     def _on_checkpoint(self, event, mode: str) -> None:
         if event.client_id is None:
@@ -410,9 +416,11 @@ class StudioUI:
             return
         path, mode = self._retrain_offer, self.ctx.retrain.mode
         dd = self.ckpt[mode]
-        dd.options = tuple(o for o in dd.options if o != NO_CHECKPOINT) + (str(path),)
+        name = f"{path.parent.name}/{path.name}"  # retrain runs all write best.pt
+        self._ckpt_paths[mode][name] = path
+        dd.options = tuple(o for o in dd.options if o != NO_CHECKPOINT) + (name,)
         dd.disabled = False
-        dd.value = str(path)
+        dd.value = name
         try:
             self._load(mode)
             self.retrain_md.content = f"Loaded {path.name} for {mode}."

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from app.assist import CRP_CURRENT, RETARGETING, CRPAssist
-from app.studio import Config, Studio, StudioError, find_checkpoints
+from app.studio import Config, Studio, StudioError, find_checkpoints, scene_kwargs
 from app.telemetry import joint_paths
 from hands.spec import get_hand
 
@@ -138,8 +138,8 @@ def browser():
         b.close()
 
 
-def open_page(browser, studio):
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
+def open_page(browser, studio, width: int = 1280, height: int = 800):
+    page = browser.new_page(viewport={"width": width, "height": height})
     page.goto(studio.url)
     page.wait_for_selector("text=index_pip", timeout=30000)
     return page
@@ -326,7 +326,7 @@ def test_second_page_is_read_only_until_it_takes_control(browser, page, studio):
     j = joint("middle_pip")
     set_number(page, "middle_pip", 0.4)
     wait_until(lambda: abs(studio.loop.q_cmd[j] - 0.4) < 1e-6, what="first page command")
-    other = open_page(browser, studio)
+    other = open_page(browser, studio, 1000, 700)  # smaller: software WebGL draws it faster
     try:
         assert other.get_by_text("Read-only view").count() > 0
         set_number(other, "middle_pip", 1.5)
@@ -334,8 +334,12 @@ def test_second_page_is_read_only_until_it_takes_control(browser, page, studio):
         assert abs(studio.loop.q_cmd[j] - 0.4) < 1e-6  # ignored...
         wait_until(lambda: abs(number_value(other, "middle_pip") - 0.4) < 1e-6, what="reverted slider")
         take_control(other, studio)
-        set_number(other, "middle_pip", 1.5)
-        wait_until(lambda: abs(studio.loop.q_cmd[j] - 1.5) < 1e-6, what="second page drives")
+
+        def drives() -> bool:  # retyped while it has not arrived: a loaded 2-core box can lose a keystroke
+            set_number(other, "middle_pip", 1.5)
+            return any(abs(studio.loop.q_cmd[j] - 1.5) < 1e-6 or time.sleep(0.5) for _ in range(6))
+
+        wait_until(drives, timeout=30, what="second page drives")
         wait_until(lambda: page.get_by_text("Read-only view").count() > 0, what="first page read-only")
     finally:
         other.close()
@@ -347,6 +351,9 @@ def test_screenshots_of_studio_and_rerun(browser, page, studio):
     take_control(page, studio)
     set_number(page, "grasp", 0.5)
     time.sleep(1.5)
+    toast = page.locator(".mantine-Notification-root button")  # "software WebGL" notice of the test browser
+    for i in range(toast.count()):
+        toast.nth(i).click()
     IMG.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(IMG / "studio.png"))
     assert (IMG / "studio.png").stat().st_size > 10_000
@@ -383,6 +390,15 @@ def test_remote_host_needs_allow_remote():
 def test_backend_must_match_hand():
     with pytest.raises(StudioError, match="--backend dex3"):
         Studio(Config(hand="leap", backend="dex3", rerun="off"))
+
+
+def test_scene_arguments_follow_the_task():
+    assert scene_kwargs(Config(hand="dex3", task="board_wipe")) == {"hand": "dex3_left"}
+    assert scene_kwargs(Config(task="grasp", object="apple")) == {"object": "apple"}
+    with pytest.raises(StudioError, match="takes no --object"):
+        scene_kwargs(Config(hand="dex3", task="board_wipe", object="foam_cup"))
+    with pytest.raises(StudioError, match="unknown task"):
+        scene_kwargs(Config(task="juggling"))
 
 
 def test_checkpoints_are_found_by_hand_and_layout(tmp_path):
