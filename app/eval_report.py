@@ -492,6 +492,14 @@ def explain(unit: str, table: Table | None, meta: dict) -> str:
                     "likely the trained model adds lag or bias to the scripted operator's command "
                     "instead of the contact-aware correction the paper's model gave."
                 )
+    if table is not None and any(f.key == "time_s" for f in table.figs) and "success" in table.rows[0].stats:
+        stuck = [r for r in table.rows if r.stats["success"].n and r.stats["success"].k == 0]
+        if stuck:
+            names = "; ".join(", ".join(_fmt_label(v) for v in r.labels.values()) for r in stuck)
+            parts.append(
+                f"No trial completed in {len(stuck)} of {len(table.rows)} rows ({names}): their time is "
+                "the episode's time limit, not a completion time, so it cannot agree with the paper's."
+            )
     for note in meta.get("notes", []):
         if unit in _DATA and note.startswith(f"dataset {_DATA[unit][0]}:") and "demonstrator success" in note:
             parts.append(f"Training data: {note.split(': ', 1)[1]}.")

@@ -235,3 +235,25 @@ def test_tiny_run_end_to_end_with_a_missing_scene(tmp_path, monkeypatch):
     assert "episodes: 6 done earlier, 0 to run" in (out / "eval.log").read_text()
     with pytest.raises(E.EvalError, match="size 'tiny', seed 0.*seed 1"):
         E.main(dataclasses.replace(cfg, seed=1))
+
+
+def test_likely_reasons_come_from_the_numbers():
+    outs = [cup(s, op, "Retargeting", 60.0, 0, 0) for s in range(3) for op in P.OPERATORS]
+    outs += [cup(s, "novice", "CRP w/ current", 60.0, 3, 0) for s in range(3)]
+    for o in outs:
+        o["metrics"]["success"] = False
+    meta = {"size": "smoke", "sizes": {"epochs": 3, "grasp_per_object": 1, "free_space": 2}}
+    text = R.explain("cup_stack", R.aggregate("cup_stack", outs), meta)
+    assert "from 12 demos for 3 epoch(s)" in text
+    assert (
+        "novice operator, CRP w/ current did worse than plain retargeting on deformed (75 % vs 0 %)" in text
+    )
+    assert "skilled operator, CRP" not in text  # no CRP episodes for the skilled operator
+    assert "No trial completed in 3 of 6 rows" in text
+    fell = [
+        ep("card_pick", s, {"success": False, "tolerant": False, "multi": False, "missed": True}, mode=m)
+        for s in range(2)
+        for m in P.POLICIES
+    ]
+    text = R.explain("card_pick", R.aggregate("card_pick", fell), {"size": "full"})
+    assert "never reached 'strict' in any condition (4 trials)" in text and "demos for" not in text
