@@ -198,7 +198,7 @@ class CardPickScene(Scene):
             elif name == "index_1":
                 q[i] = s[name] * cfg.index_1
             elif name.startswith("thumb"):
-                q[i] = cfg.thumb[int(name[-1])]
+                q[i] = s[name] * cfg.thumb[int(name[-1])]
             elif name.startswith("middle"):
                 q[i] = s[name] * cfg.middle[int(name[-1])]
         return spec.clip(q)

@@ -219,6 +219,9 @@ def test_card_pick_uses_a_dex3(cards):
         CardPickScene(hand="leap")
     with pytest.raises(CardPickError, match="n_cards"):
         CardPickConfig(n_cards=(1, 3))
+    right = CardPickScene(hand="dex3_right", config=CardPickConfig(time_limit=5.5))
+    run_episode(right, "demonstrator", 0)  # the mirrored hand presses with the same script
+    assert right.metrics()["n_cards"] == 1
 
 
 def test_card_demonstrator_draws_exactly_one(cards):
