@@ -235,7 +235,7 @@ def aggregate(unit: str, outcomes: list[dict]) -> Table:
         t = Table(
             unit,
             [("mode", "Policy")],
-            [Fig("strict", "Strict (1 card)"), Fig("tolerant", "Tolerant (1-2)"), Fig("two_plus", "2+ cards")]
+            [Fig("strict", "Strict (1 card)"), Fig("tolerant", "Tolerant (1-2)"), Fig("two_plus", ">2 cards")]
             + [Fig("missed", "Missed")],
         )
         for pol in P.POLICIES:
@@ -244,7 +244,11 @@ def aggregate(unit: str, outcomes: list[dict]) -> Table:
             row.stats = {
                 "strict": m.flag("success"),
                 "tolerant": m.flag("tolerant"),
-                "two_plus": m.flag("multi"),
+                # the paper's "2+ cards" failure is more than two cards: strict + exactly two + this
+                # + missed = 100 % in its table (55.8 + 9.6 + 7.7 + 26.9)
+                "two_plus": wilson(
+                    sum(1 for v in m.values("n_cards") if int(v) > 2), len(m.values("n_cards"))
+                ),
                 "missed": m.flag("missed"),
             }
             t.rows.append(row)

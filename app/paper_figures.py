@@ -45,6 +45,8 @@ BOTTLE_HOLD = {
     (350, "w/ current"): {"stable": 0.417, "slipped": 0.583, "fell": 0.0},
 }
 
+# strict: exactly one card; tolerant: one or two; two_plus: the paper's "2+ cards" failure, which
+# its text calls drawing more than two (strict + exactly two + two_plus + missed = 100 %)
 CARD_PICK = {
     "w/o current": {"strict": 0.558, "tolerant": 0.654, "two_plus": 0.077, "missed": 0.269},
     "w/ current": {"strict": 0.769, "tolerant": 0.904, "two_plus": 0.0, "missed": 0.096},

@@ -66,7 +66,8 @@ def test_bottle_card_and_aggregation_figures():
     row = t.rows[0]
     assert [r.labels["mode"] for r in t.rows] == list(P.POLICIES)
     assert row.stats["strict"] == wilson(2, 5) and row.stats["tolerant"] == wilson(3, 5)
-    assert row.stats["two_plus"] == wilson(2, 5) and row.stats["missed"] == wilson(1, 5)
+    # the paper's "2+ cards" is more than two (its four columns add to 100 % with strict + tolerant)
+    assert row.stats["two_plus"] == wilson(1, 5) and row.stats["missed"] == wilson(1, 5)
 
     # hold success counts only episodes that grasped first; slipped still holds
     agg = [
