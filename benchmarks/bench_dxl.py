@@ -5,13 +5,18 @@ dxl_cycles_per_s: one SYNC READ of 126..135 from 16 motors plus one SYNC WRITE o
 dxl_tick_ms_p50 / _p95: LeapHand.read() + LeapHand.command(), the studio's per-tick bus cost.
 dds_cycles_per_s: Dex3Hand.command() + Dex3Hand.read() pairs per second over CycloneDDS on loopback
     (read returns the newest state the listener has; the emulator publishes at 30 Hz).
-The pty has no baud limit, so the Dynamixel figures are an upper bound for a real 4 Mbps bus.
+The Dynamixel emulator runs in its own process (`cat-studio emulate leap`), as servos are not in
+the studio's; the pty has no baud limit, so these figures are an upper bound for a real 4 Mbps bus.
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -82,14 +87,30 @@ def _dds_cycles() -> tuple[float, int]:
         return rate, emu.stats["cmds"]
 
 
-def run() -> dict:
-    from hands.dxl_emulator import DxlEmulator
-    from hands.spec import get_hand
+def _emulator_process() -> tuple[subprocess.Popen, str]:
+    """`cat-studio emulate leap` in its own process (as a real bus: the servos are not in ours)."""
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-m", "app.cli", "emulate", "leap"],
+        cwd=root,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    for line in proc.stdout:
+        if line.startswith("port:"):
+            return proc, line.split(":", 1)[1].strip()
+    proc.kill()
+    raise RuntimeError("cat-studio emulate leap printed no port")
 
-    spec = get_hand("leap")
-    with DxlEmulator(spec, clock="wall") as emu:
-        cycles, failures = _dxl_cycles(emu.port)
-        ticks = _leap_ticks(emu.port)
+
+def run() -> dict:
+    proc, port = _emulator_process()
+    try:
+        cycles, failures = _dxl_cycles(port)
+        ticks = _leap_ticks(port)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
     dds_rate, dds_taken = _dds_cycles()
     return {
         "dxl_cycles_per_s": round(cycles, 1),
