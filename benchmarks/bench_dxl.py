@@ -1,16 +1,20 @@
 """Real-driver bus speed against the emulators (pty Dynamixel chain, loopback DDS).
 
 dxl_cycles_per_s: one SYNC READ of 126..135 from 16 motors plus one SYNC WRITE of Goal Position,
-    through plain dynamixel-sdk (`GroupSyncRead.txRxPacket`, `GroupSyncWrite.txPacket`); goal >= 200.
+    through plain dynamixel-sdk (`GroupSyncRead.txRxPacket`, `GroupSyncWrite.txPacket`), from the
+    median cycle; goal >= 200. `_overall` includes the cycles a loaded machine made time out
+    (the SDK then waits its ~34 ms packet timeout), counted in dxl_cycle_failures.
 dxl_tick_ms_p50 / _p95: LeapHand.read() + LeapHand.command(), the studio's per-tick bus cost.
 dds_cycles_per_s: Dex3Hand.command() + Dex3Hand.read() pairs per second over CycloneDDS on loopback
-    (read returns the newest state the listener has; the emulator publishes at 30 Hz).
+    against `cat-studio emulate dex3` (read returns the newest state the listener has; the emulator
+    publishes at 30 Hz and takes the newest commands once per period).
 The Dynamixel emulator runs in its own process (`cat-studio emulate leap`), as servos are not in
 the studio's; the pty has no baud limit, so these figures are an upper bound for a real 4 Mbps bus.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -40,12 +44,13 @@ def _dxl_cycles(port: str) -> tuple[float, int]:
         for i in range(16):
             reader.addParam(i)
             writer.addParam(i, list(dxl.HOME_TICK.to_bytes(4, "little")))
-        failures = 0
-        t0 = time.perf_counter()
+        failures, times = 0, []
         for _ in range(DXL_CYCLES):
+            t0 = time.perf_counter()
             failures += reader.txRxPacket() != sdk.COMM_SUCCESS
             failures += writer.txPacket() != sdk.COMM_SUCCESS
-        return DXL_CYCLES / (time.perf_counter() - t0), failures
+            times.append(time.perf_counter() - t0)
+        return np.array(times), failures
     finally:
         ph_port.closePort()
 
@@ -69,13 +74,14 @@ def _leap_ticks(port: str) -> np.ndarray:
 
 def _dds_cycles() -> tuple[float, int]:
     from hands.dex3 import Dex3Config, Dex3Hand
-    from hands.dex3_emulator import Dex3Emulator
     from hands.spec import get_hand
 
     spec = get_hand("dex3_left")
     domain = 200 + os.getpid() % 30
-    with Dex3Emulator(spec, domain_id=domain, iface="lo") as emu:
-        with Dex3Hand(spec, Dex3Config(side="left", iface="lo", domain_id=domain)) as hand:
+    proc, _ = _emulator_process("dex3", "--iface", "lo", "--domain-id", str(domain), until="run:")
+    try:
+        cfg = Dex3Config(side="left", iface="lo", domain_id=domain, connect_timeout_s=10.0, lost_after_s=5.0)
+        with Dex3Hand(spec, cfg) as hand:
             q = np.array(spec.open_pose)
             n, t0 = 0, time.perf_counter()
             while time.perf_counter() - t0 < DDS_SECONDS:
@@ -83,43 +89,49 @@ def _dds_cycles() -> tuple[float, int]:
                 hand.read()
                 n += 1
             rate = n / (time.perf_counter() - t0)
-        time.sleep(0.1)
-        return rate, emu.stats["cmds"]
+    finally:
+        summary = _stop(proc)
+    return rate, summary.get("cmds", 0)
 
 
-def _emulator_process() -> tuple[subprocess.Popen, str]:
-    """`cat-studio emulate leap` in its own process (as a real bus: the servos are not in ours)."""
+def _emulator_process(*args: str, until: str = "port:") -> tuple[subprocess.Popen, str]:
+    """`cat-studio emulate ...` in its own process (as real hardware: the motors are not in ours)."""
     root = Path(__file__).resolve().parent.parent
     proc = subprocess.Popen(
-        [sys.executable, "-u", "-m", "app.cli", "emulate", "leap"],
-        cwd=root,
-        stdout=subprocess.PIPE,
-        text=True,
+        [sys.executable, "-u", "-m", "app.cli", "emulate", *args], cwd=root, stdout=subprocess.PIPE, text=True
     )
     for line in proc.stdout:
-        if line.startswith("port:"):
+        if line.startswith(until):
             return proc, line.split(":", 1)[1].strip()
     proc.kill()
-    raise RuntimeError("cat-studio emulate leap printed no port")
+    raise RuntimeError(f"cat-studio emulate {' '.join(args)} never printed {until!r}")
+
+
+def _stop(proc: subprocess.Popen) -> dict:
+    """Ctrl-C the emulator; its summary line."""
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=10)
+    lines = [ln for ln in out.splitlines() if ln.startswith("summary:")]
+    return json.loads(lines[-1].split(":", 1)[1]) if lines else {}
 
 
 def run() -> dict:
-    proc, port = _emulator_process()
+    proc, port = _emulator_process("leap")
     try:
-        cycles, failures = _dxl_cycles(port)
+        cycle_s, failures = _dxl_cycles(port)
         ticks = _leap_ticks(port)
     finally:
-        proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=10)
+        _stop(proc)
     dds_rate, dds_taken = _dds_cycles()
     return {
-        "dxl_cycles_per_s": round(cycles, 1),
+        "dxl_cycles_per_s": round(1.0 / float(np.median(cycle_s)), 1),
+        "dxl_cycles_per_s_overall": round(len(cycle_s) / float(cycle_s.sum()), 1),
         "dxl_cycle_failures": int(failures),
         "dxl_tick_ms_p50": round(float(np.median(ticks)), 3),
         "dxl_tick_ms_p95": round(float(np.percentile(ticks, 95)), 3),
         "dds_cycles_per_s": round(dds_rate, 1),
         "dds_cmds_taken_by_emulator": int(dds_taken),
-        "dxl_meets_200_hz": bool(cycles >= 200),
+        "dxl_meets_200_hz": bool(1.0 / np.median(cycle_s) >= 200),
     }
 
 
