@@ -553,17 +553,39 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
+def _read_done(path: Path, log) -> dict[str, dict]:
+    """Outcomes already in episodes.jsonl. A cut-off last line (a run killed mid-write) is dropped
+    and its episode runs again; a broken line anywhere else is an error."""
+    done: dict[str, dict] = {}
+    if not path.exists():
+        return done
+    lines = path.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if i == len(lines) - 1:
+                log(f"episodes: dropping the cut-off last line of {path} (it runs again)")
+                path.write_text("".join(x + "\n" for x in lines[:-1]))
+                break
+            raise EvalError(
+                f"{path} line {i + 1} is not valid JSON ({exc}); fix or delete that line"
+            ) from None
+        done[rec["key"]] = rec
+    return done
+
+
 def run_episodes(cfg: Config, jobs: list[EpisodeJob], log) -> list[dict]:
     """Run the jobs not yet in episodes.jsonl; returns every outcome of these jobs."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
     from tqdm import tqdm
 
     path = cfg.out / "episodes.jsonl"
-    done: dict[str, dict] = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            if line.strip():
-                rec = json.loads(line)
-                done[rec["key"]] = rec
+    done = _read_done(path, log)
     todo = [j for j in jobs if j.key not in done]
     log(f"episodes: {len(jobs) - len(todo)} done earlier, {len(todo)} to run")
     bar = tqdm(total=len(todo), desc="eval", unit="ep", disable=not cfg.progress)
@@ -579,10 +601,18 @@ def run_episodes(cfg: Config, jobs: list[EpisodeJob], log) -> list[dict]:
             _init_worker()
             for job in todo:
                 keep(run_job(job))
-        else:
-            with mp.get_context("spawn").Pool(cfg.workers, initializer=_init_worker) as pool:
-                for rec in pool.imap_unordered(run_job, todo):
-                    keep(rec)
+        elif todo:
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker) as pool:
+                futures = [pool.submit(run_job, job) for job in todo]
+                try:
+                    for fut in as_completed(futures):
+                        keep(fut.result())
+                except BrokenProcessPool as exc:
+                    raise EvalError(
+                        f"an episode worker process died ({exc}); {len(done)} outcomes are saved in {path}: "
+                        "rerun the same command to resume"
+                    ) from None
     bar.close()
     return [done[j.key] for j in jobs]
 

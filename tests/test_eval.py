@@ -177,6 +177,16 @@ def test_resume_skips_episodes_already_done(tmp_path, monkeypatch):
     E.run_episodes(cfg, jobs, log=lambda msg: None)
     assert ran == []
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 3
+    # a run killed mid-write leaves a cut-off last line: that episode runs again
+    path = tmp_path / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:2]) + "\n" + lines[2][:15])
+    E.run_episodes(cfg, jobs, log=lambda msg: None)
+    assert ran == [jobs[2].key]
+    assert [json.loads(x)["key"] for x in path.read_text().splitlines()] == [j.key for j in jobs]
+    path.write_text("{broken\n" + "\n".join(lines) + "\n")
+    with pytest.raises(E.EvalError, match="line 1 is not valid JSON"):
+        E.run_episodes(cfg, jobs, log=lambda msg: None)
 
 
 def test_plan_covers_every_condition_with_paired_seeds():
