@@ -62,7 +62,8 @@ def _leap_ticks(port: str) -> np.ndarray:
     spec = get_hand("leap")
     open_, closed = np.array(spec.open_pose), np.array(spec.closed_pose)
     times = []
-    with LeapHand(spec, LeapConfig(port=port, setup_retries=8)) as hand:
+    cfg = LeapConfig(port=port, setup_retries=8, lost_after_s=5.0, lost_after_reads=50)  # timing, not loss
+    with LeapHand(spec, cfg) as hand:
         for k in range(LEAP_TICKS):
             s = 0.5 - 0.5 * np.cos(2 * np.pi * k / 90)
             t0 = time.perf_counter()
