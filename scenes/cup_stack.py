@@ -33,7 +33,7 @@ from scenes.grasp import (
 )
 from scenes.objects import get_object
 from scenes.operators import Phase, PhaseOperator, Synergy
-from scenes.scene_utils import HandObjectScene, PlacedObject, add_object, yaw_quat
+from scenes.scene_utils import HandObjectScene, PlacedObject, add_object, quat_to_mat, yaw_quat
 
 N_CUPS = 4
 CUP = "foam_cup"
@@ -210,9 +210,6 @@ class StackOperator(PhaseOperator):
     CLEAR = 0.03  # m, carried cup's bottom above the tower's top while moving over
     BACK = 0.03  # m, wrist backs off along its -x after releasing
 
-    def back(self, yaw: float) -> np.ndarray:
-        return -self.BACK * np.array([np.cos(yaw), np.sin(yaw), 0.0])
-
     def setup(self, scene) -> None:
         super().setup(scene)
         self.next_cup = 1
@@ -232,13 +229,33 @@ class StackOperator(PhaseOperator):
         phases = pick_phases(name, cup, pos, yaw, lift)
         w_over, quat = top_grasp_wrist(over, cup, yaw)
         w_place, _ = top_grasp_wrist(target + [0, 0, 0.004], cup, yaw)
+        self.target = target
+        self.carried = name
         return phases + [
             Phase("carry_move", 1.8, w_over, quat, hand="hold", obj=name),
             Phase("carry_lower", 1.2, w_place, quat, hand="hold", obj=name),
-            Phase("release", 1.6, w_place, quat, hand="open", obj=name),
-            Phase("retreat", 0.6, w_place + [0, 0, 0.02], quat, hand="pre"),
-            Phase("retreat_up", 1.0, w_place + self.back(yaw) + [0, 0, 0.16], quat, hand="pre"),
+            Phase("release", 1.6, None, quat, hand="open", obj=name),
+            Phase("retreat", 0.6, None, quat, hand="pre"),
+            Phase("retreat_up", 1.0, None, quat, hand="pre"),
         ]
+
+    def _next_phase(self, scene, view) -> None:
+        super()._next_phase(scene, view)
+        ph = self.phase
+        if ph is not None and ph.name == "retreat":  # straight up out of the opened hand's way
+            ph.wrist = self.wrist_pos + [0, 0, 0.02]
+        if ph is not None and ph.name == "retreat_up":
+            back = -self.BACK * quat_to_mat(self.wrist_quat)[:, 0]
+            ph.wrist = self.wrist_pos + back + [0, 0, 0.14]
+
+    def script(self, scene, view):
+        ph = self.phase
+        if ph is not None and ph.name in ("carry_move", "carry_lower") and not self._phase_over():
+            # watch the carried cup, not the hand: aim so the cup itself lands on the tower
+            off = np.asarray(view[f"{self.carried}_pos"]) - np.asarray(view["wrist_pos"])
+            lift = self.CLEAR + 0.005 if ph.name == "carry_move" else 0.003
+            ph.wrist = self.target + [0, 0, lift] - off
+        return super().script(scene, view)
 
 
 class StackDemonstrator(StackOperator):
