@@ -1,0 +1,89 @@
+"""Task scenes: simulation speed per task and the demonstrator's success on the LEAP tasks.
+
+Figures:
+  episodes_realtime_factor_<task>:  simulated s per wall s (one process, 30 Hz control,
+                                     demonstrator episodes) for every task in scenes.SCENES
+                                     that imports (missing modules are skipped with a note)
+  demonstrator_success_<task>:      share of 20 seeded demonstrator episodes that succeed
+                                     (LEAP tasks); for `grasp` the mean over all ten objects,
+                                     with demonstrator_success_grasp_<object> per object
+  demonstrator_deformed_grasp_foam_cup / novice_deformed_grasp_foam_cup: share of 20
+                                     episodes that deformed the foam cup (plain retargeting)
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from app.rollout import run_episode
+from scenes import SCENES, make_operator, make_scene
+from scenes.objects import OBJECTS
+
+# 20 seeded episodes per success figure; BENCH_SCENES_SEEDS overrides it (and is reported)
+# for a quick run on a busy machine.
+SEEDS = int(os.environ.get("BENCH_SCENES_SEEDS", "20"))
+SPEED_EPISODES = 2
+
+
+def _scene(task: str, **kwargs):
+    try:
+        return make_scene(task, 0, **kwargs)
+    except ImportError as exc:
+        print(f"[bench_scenes] skipping {task}: {exc}")
+        return None
+
+
+def _realtime(scene) -> float:
+    op = make_operator("demonstrator", scene)
+    sim = wall = 0.0
+    for s in range(SPEED_EPISODES):
+        t0 = time.perf_counter()
+        r = run_episode(scene, op, seed=s)
+        wall += time.perf_counter() - t0
+        sim += r["duration_s"]
+    return sim / wall
+
+
+def _success(scene, kind: str, seeds: int = SEEDS) -> list[dict]:
+    op = make_operator(kind, scene)
+    return [run_episode(scene, op, seed=s)["metrics"] for s in range(seeds)]
+
+
+def run() -> dict:
+    out: dict[str, float] = {"scenes_success_seeds": SEEDS}
+    for task in SCENES:
+        kwargs = {"object": "foam_cup"} if task == "grasp" else {}
+        scene = _scene(task, **kwargs)
+        if scene is None:
+            continue
+        out[f"episodes_realtime_factor_{task}"] = round(_realtime(scene), 2)
+        if scene.hand_name != "leap":
+            continue
+        if task == "grasp":
+            rates = []
+            for obj in OBJECTS:
+                m = _success(make_scene("grasp", 0, object=obj), "demonstrator")
+                rate = float(np.mean([x["success"] for x in m]))
+                out[f"demonstrator_success_grasp_{obj}"] = rate
+                rates.append(rate)
+                if obj == "foam_cup":
+                    out["demonstrator_deformed_grasp_foam_cup"] = float(np.mean([x["deformed"] for x in m]))
+            out["demonstrator_success_grasp"] = float(np.mean(rates))
+            novice = _success(make_scene("grasp", 0, object="foam_cup"), "novice")
+            out["novice_deformed_grasp_foam_cup"] = float(np.mean([x["deformed"] for x in novice]))
+        else:
+            m = _success(scene, "demonstrator")
+            out[f"demonstrator_success_{task}"] = float(np.mean([x["success"] for x in m]))
+            if task == "cup_stack":
+                out["demonstrator_deformed_cup_stack"] = float(np.mean([x["deformed"] for x in m]))
+                novice = _success(scene, "novice", seeds=max(1, SEEDS // 2))
+                out["novice_deformed_cup_stack"] = float(np.mean([x["deformed"] for x in novice]))
+    return out
+
+
+if __name__ == "__main__":
+    for k, v in run().items():
+        print(k, v)
