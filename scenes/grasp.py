@@ -1,10 +1,18 @@
 """`grasp`: grasp-and-lift of one object (the paper's 550-demo teleop set), and `free_space`.
 
-GraspScene(object="foam_cup"): the object stands on the table near the
-origin (reset(seed) shifts it by up to +-2 cm and turns it); the LEAP hand
-starts above it on its 6-DoF wrist. Success (from sim state): the object is
-at least `lift_height` * 0.8 above its rest height while the hand touches it,
-for `hold_time` s. `done` at success + the hold or at `time_limit`.
+GraspScene(object="foam_cup"): the object stands near the origin (reset(seed)
+shifts it by up to +-2 cm and turns it); the LEAP hand starts above it on its
+6-DoF wrist. The LEAP thumb hangs ~12.5 cm under the wrist in the palm-down grasp,
+so objects too short for it to clear the table stand on a thin post (`pedestal_height`).
+Success (from sim state): the object is at least `lift_height` * 0.8 above its
+rest height, touches neither table nor post, and the hand touched it within the
+last TOUCH_GRACE s, for `hold_time` s. `done` at success + the hold or at `time_limit`.
+
+Demonstrator (privileged): `DigitForceClosure` closes fingers and thumb as two
+synergies, each regulated on its own contact force with the object (read from the
+sim, standing in for a person's visual judgement of squeeze) to `grip_target`, and
+capped below the yield force of fragile objects. Novice / skilled use the shared
+visual closure of scenes.operators (overshoot past visible contact, delayed).
 
 FreeSpaceScene: no object; the operators make random free hand and wrist
 motions (free-space demos expose the model to actuation-only current).
