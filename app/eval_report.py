@@ -680,6 +680,17 @@ def table_json(table: Table) -> dict:
     }
 
 
+def _clean(x):
+    """NaN / inf -> None everywhere, so results.json is strict JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
 def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta: dict) -> dict:
     """Write report.md, results.json and plots/ under `out`; returns the results dict."""
     out = Path(out)
@@ -733,7 +744,7 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
     results["disagreements"] = found_all
     results["not_judged"] = unjudged
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    (out / "results.json").write_text(json.dumps(_clean(results), indent=2, default=str, allow_nan=False))
     (out / "report.md").write_text("\n".join(md) + "\n")
     return results
 
