@@ -135,7 +135,7 @@ def test_write_report_has_every_row_and_not_available_units(tmp_path):
         "wall_s_total": 30.0,
     }
     calibration = {
-        "leap": {"rmse_g": 16.0, "r2": 0.96, "n_test": 50},
+        "leap": {"rmse_g": 16.0, "r2": 0.96, "n_test": 50, "per_finger": {"ring": {"r2": float("nan")}}},
         "dex3": {"error": "calibration failed: x"},
     }
     results = R.write_report(tmp_path, _all_units_outcomes(), calibration, meta)
@@ -148,7 +148,7 @@ def test_write_report_has_every_row_and_not_available_units(tmp_path):
     for kl in E.KL_WEIGHTS:
         assert md.count(f"\n| {kl:g} |") == 2
     assert "## Where the simulation disagrees with the paper" in md
-    on_disk = json.loads((tmp_path / "results.json").read_text())
+    on_disk = json.loads((tmp_path / "results.json").read_text(), parse_constant=pytest.fail)  # strict JSON
     assert on_disk["meta"]["wall_s_total"] == 30.0 and on_disk["meta"]["seeds"]["cup_stack"] == [0, 1]
     assert on_disk["experiments"]["card_pick"]["status"] == "not available"
     cup_rows = on_disk["experiments"]["cup_stack"]["rows"]
