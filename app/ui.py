@@ -9,6 +9,8 @@ Callbacks with no client (our own programmatic updates) are ignored.
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import threading
 import time
 from dataclasses import dataclass, field
@@ -87,6 +89,10 @@ class StudioUI:
         self._stop = threading.Event()
         self._dragging = False
         self._retrain_offer: Path | None = None
+        # Value callbacks run here, one at a time and in arrival order, with the value the client
+        # sent (captured on viser's event loop before the refresh thread can overwrite the handle).
+        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="studio-ui-cb")
+        self._shown_mode = loop.mode
         self.view = SceneView(server, ctx.model, ctx.qpos_idx)
         self._aim_camera()
         self._build()
@@ -155,7 +161,7 @@ class StudioUI:
         self.status = gui.add_markdown("starting...", order=-97)
         with gui.add_folder("Assist"):
             self.assist = gui.add_dropdown("Assist", MODES, initial_value=RETARGETING)
-            self.assist.on_update(self._on_assist)
+            self._on_value(self.assist, self._on_assist)
             self.ckpt: dict[str, object] = {}
             self._ckpt_paths: dict[str, dict[str, Path]] = {}  # mode -> shown name -> file
             for mode in MODE_USES_CURRENT:
@@ -196,7 +202,7 @@ class StudioUI:
         with gui.add_folder("Joints"):
             q0 = self.loop.q_cmd
             self.grasp = gui.add_slider("grasp", 0.0, 1.0, 0.01, 0.0)
-            self.grasp.on_update(self._on_grasp)
+            self._on_value(self.grasp, self._on_grasp)
             self.sliders = []
             for finger, idx in spec.fingers:
                 with gui.add_folder(finger):
@@ -208,7 +214,7 @@ class StudioUI:
                             0.01,
                             float(q0[j]),
                         )
-                        s.on_update(lambda e, j=j: self._on_slider(e, j))
+                        self._on_value(s, lambda e, v, j=j: self._on_slider(e, v, j))
                         self.sliders.append((j, s))
         if self.ctx.telemetry is not None or self.ctx.rerun_url:
             link = f"[Open the Rerun viewer]({self.ctx.rerun_url})" if self.ctx.rerun_url else "Rerun: on"
@@ -240,6 +246,21 @@ class StudioUI:
             self.wrist_gizmo.on_update(self._on_wrist)
 
     # --- callbacks (viser's thread pool): record the wish, nothing more ----------------------
+    def _on_value(self, handle, fn) -> None:
+        """Call `fn(event, value)` on update, `value` being what the client sent."""
+
+        async def cb(event) -> None:
+            value = event.target.value
+            fut = asyncio.get_running_loop().run_in_executor(self._executor, fn, event, value)
+            fut.add_done_callback(self._report)
+
+        handle.on_update(cb)
+
+    def _report(self, fut) -> None:
+        exc = fut.exception()
+        if exc is not None:
+            self._warn(f"UI callback failed: {type(exc).__name__}: {exc}")
+
     def _warn(self, text: str) -> None:
         self.loop.warn(text)
 
@@ -255,23 +276,23 @@ class StudioUI:
 
         return cb
 
-    def _on_slider(self, event, j: int) -> None:
+    def _on_slider(self, event, value, j: int) -> None:
         if event.client_id is None:
             return
         if not self._controls(event):
             event.target.value = float(self.loop.q_cmd[j])
             return
         q = self.loop.q_cmd
-        q[j] = float(event.target.value)
+        q[j] = float(value)
         self.loop.set_command(q, source="ui")
 
-    def _on_grasp(self, event) -> None:
+    def _on_grasp(self, event, value) -> None:
         if event.client_id is None:
             return
         if not self._controls(event):
             event.target.value = self._grasp_value
             return
-        g = float(event.target.value)
+        g = float(value)
         self._grasp_value = g
         lo, hi = np.asarray(self.spec.open_pose), np.asarray(self.spec.closed_pose)
         q = lo + g * (hi - lo)
@@ -285,10 +306,10 @@ class StudioUI:
             if abs(s.value - q[j]) > 5e-3:
                 s.value = float(np.clip(round(float(q[j]), 2), s.min, s.max))
 
-    def _on_assist(self, event) -> None:
+    def _on_assist(self, event, value) -> None:
         if event.client_id is None:
             return
-        mode = event.target.value
+        mode = value
         if not self._controls(event):
             event.target.value = self.loop.mode
             return
@@ -461,7 +482,8 @@ class StudioUI:
         if loop.error is not None:
             lines.insert(0, f"**LOOP STOPPED: {loop.error}**")
         self.status.content = "\n\n".join(lines)
-        if self.assist.value != loop.mode:  # e.g. a fallback after a model error
+        if loop.mode != self._shown_mode:  # the loop switched (a request, or a fallback after an error)
+            self._shown_mode = loop.mode
             self.assist.value = loop.mode
         session = self.ctx.session
         rec = f" · recording {loop.stats.frames_recorded} frames" if session.state == RECORDING else ""
@@ -495,3 +517,4 @@ class StudioUI:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
+        self._executor.shutdown(wait=False, cancel_futures=True)

@@ -382,6 +382,30 @@ def test_screenshots_of_studio_and_rerun(browser, page, studio):
     assert (IMG / "rerun.png").stat().st_size > 10_000
 
 
+@pytest.mark.browser
+def test_mode_without_checkpoint_is_refused_visibly_and_estop_freezes(page, studio):
+    from app.assist import CRP_NO_CURRENT
+
+    take_control(page, studio)
+    assert page.get_by_text("CRP w/o current: no checkpoint for leap found").count() > 0
+    choose(page, "Assist", CRP_NO_CURRENT)
+    wait_until(lambda: any("cannot switch" in w for w in studio.loop.warnings), what="refusal warning")
+    assert studio.loop.mode == RETARGETING  # not silently retargeting under another name
+    wait_until(lambda: page.get_by_text("cannot switch", exact=False).count() > 0, what="warning shown")
+    page.get_by_role("button", name="E-STOP", exact=True).click()
+    wait_until(lambda: studio.loop.last_record.held == "estop", what="E-stop engaged")
+    frozen = studio.loop.q_sent
+    set_number(page, "grasp", 0.9)
+    wait_until(
+        lambda: abs(studio.loop.q_cmd[joint("index_pip")] - frozen[joint("index_pip")]) > 0.1, what="cmd"
+    )
+    time.sleep(0.5)
+    np.testing.assert_array_equal(studio.loop.q_sent, frozen)  # the command moved, the hand did not
+    page.get_by_role("button", name="Release E-stop", exact=True).click()
+    wait_until(lambda: studio.loop.last_record.held == "", what="E-stop released")
+    wait_until(lambda: np.abs(studio.loop.q_sent - frozen).max() > 0.05, what="moving again")
+
+
 def test_remote_host_needs_allow_remote():
     with pytest.raises(StudioError, match="--allow-remote"):
         Studio(Config(host="0.0.0.0", rerun="off"))
