@@ -129,7 +129,7 @@ def _pad_layout(obj: ObjectSpec) -> list[tuple[float, float, tuple[float, float,
         ]
     if obj.shape == "cylinder":
         rx = ry = obj.size[0]
-        hh = 0.97 * obj.size[1]  # nearly full height: top grasps land on the pads, not a bare rim
+        hh = 0.85 * obj.size[1]
     elif obj.shape == "sphere":
         rx = ry = obj.size[0]
         hh = 0.6 * obj.size[0]
