@@ -334,12 +334,8 @@ def test_second_page_is_read_only_until_it_takes_control(browser, page, studio):
         assert abs(studio.loop.q_cmd[j] - 0.4) < 1e-6  # ignored...
         wait_until(lambda: abs(number_value(other, "middle_pip") - 0.4) < 1e-6, what="reverted slider")
         take_control(other, studio)
-
-        def drives() -> bool:  # retyped while it has not arrived: a loaded 2-core box can lose a keystroke
-            set_number(other, "middle_pip", 1.5)
-            return any(abs(studio.loop.q_cmd[j] - 1.5) < 1e-6 or time.sleep(0.5) for _ in range(6))
-
-        wait_until(drives, timeout=30, what="second page drives")
+        set_number(other, "middle_pip", 1.5)
+        wait_until(lambda: abs(studio.loop.q_cmd[j] - 1.5) < 1e-6, timeout=15, what="second page drives")
         wait_until(lambda: page.get_by_text("Read-only view").count() > 0, what="first page read-only")
     finally:
         other.close()
