@@ -74,6 +74,16 @@ class SnapshotSink:
         )
 
 
+LINK_COUNTERS = ("timeouts", "crc_errors", "retries", "late_packets", "stale_joints", "stale_reads")
+
+
+def link_summary(stats: dict | None) -> str:
+    """A real backend's communication counters ("timeouts 3 · crc_errors 1"), or "" for the sim."""
+    if not stats:
+        return ""
+    return " · ".join(f"{k.replace('_', ' ')} {stats[k]}" for k in LINK_COUNTERS if k in stats)
+
+
 class StudioUI:
     """Builds the GUI on `server` and keeps the view and the status up to date."""
 
@@ -479,6 +489,9 @@ class StudioUI:
             f"**Control:** client {self.controller}" + (f" · telemetry dropped {dropped}" if dropped else ""),
             f"**Warnings:**\n{warnings}",
         ]
+        link = link_summary(getattr(loop.hand, "stats", None))
+        if link:
+            lines.insert(4, f"**Link:** {link}")
         if loop.error is not None:
             lines.insert(0, f"**LOOP STOPPED: {loop.error}**")
         self.status.content = "\n\n".join(lines)

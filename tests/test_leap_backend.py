@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from app.loop import ControlLoop, LoopConfig
+from app.ui import link_summary
 from hands import dynamixel_protocol as dxl
 from hands.dxl_emulator import DxlEmulator, FaultConfig
 from hands.errors import HandError
@@ -173,6 +174,9 @@ def test_faults_are_retried_counted_and_goals_stay_in_limits():
         # the tick (what is left is mostly this shared CPU's scheduling, not the faults).
         injected = emu.stats["dropped"] + emu.stats["corrupted"] + emu.stats["late"]
         assert st["stale_joints"] < injected, (st, emu.stats)
+        # the studio's status panel shows the same counters to the operator
+        shown = link_summary(st)
+        assert f"timeouts {st['timeouts']}" in shown and f"crc errors {st['crc_errors']}" in shown
 
 
 def test_missing_motor_at_connect_names_it():
