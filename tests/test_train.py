@@ -142,22 +142,23 @@ def test_layouts_with_current_train_the_current_head():
 
 def test_tiny_dataset_overfits_and_writes_run_files(episodes, tmp_path):
     folder, _ = episodes
-    cfg = tiny_cfg(tmp_path / "run", folder, epochs=40, checkpoint_every=2, keep_checkpoints=0)
+    # kl_weight 1 keeps the training posterior from carrying the answer (see the current test).
+    cfg = tiny_cfg(tmp_path / "run", folder, epochs=8, checkpoint_every=2, keep_checkpoints=0, kl_weight=1.0)
     result = train(cfg)
     first, last = result.initial_eval["eval_ref"], min(r["eval_ref"] for r in result.history)
     assert last < first / 10, f"held-out loss fell only from {first:.4f} to {last:.4f}"
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in rows] == list(range(40))
-    assert rows[-1]["kl_weight"] == pytest.approx(1e-5)  # annealed over 2 epochs
+    assert [r["epoch"] for r in rows] == list(range(8))
+    assert [r["kl_weight"] for r in rows[:3]] == pytest.approx([0.5, 1.0, 1.0])  # annealed over 2 epochs
     assert all(r["train_cur"] is not None for r in rows)  # teleop observes current
     periodic = sorted(p.name for p in (tmp_path / "run").glob("epoch_*.pt"))
-    assert periodic == [f"epoch_{e:04d}.pt" for e in range(2, 41, 2)]
+    assert periodic == [f"epoch_{e:04d}.pt" for e in range(2, 9, 2)]
     best = load_checkpoint(result.best_path, expect_hand=HAND, expect_layout="teleop")
     best_row = min(rows, key=lambda r: r["eval_ref"])
     assert best.epoch == best_row["epoch"]
     assert best.metrics["eval_ref"] == pytest.approx(best_row["eval_ref"])
     assert best.manifest_hash == build_dataset([folder], "teleop").manifest_hash
-    assert best.train_config["resolved"]["epochs"] == 40
+    assert best.train_config["resolved"]["epochs"] == 8
     assert (tmp_path / "run" / "best.pt").stat().st_size < 10 * 2**20
 
 
@@ -200,7 +201,7 @@ def test_bad_runs_are_refused(episodes, tmp_path):
 def test_torchrun_two_processes_match_one(episodes, tmp_path):
     folder, _ = episodes
     common = [
-        "--data", str(folder), "--epochs", "3", "--lr", "3e-3", "--batch-size", "32", "--seed", "0",
+        "--data", str(folder), "--epochs", "3", "--lr", "3e-5", "--batch-size", "32", "--seed", "0",
         "--device", "cpu", "--threads", "1", "--no-progress",
     ]  # fmt: skip
     for key, value in TINY.items():
@@ -213,15 +214,17 @@ def test_torchrun_two_processes_match_one(episodes, tmp_path):
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     ddp = [json.loads(line) for line in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
-    single = train(tiny_cfg(tmp_path / "single", folder, epochs=3)).history
+    # A small lr: Adam divides by sqrt(v), so at a large lr float-order noise in near-zero
+    # gradients grows into visibly different curves within a few epochs, hiding real mismatches.
+    single = train(tiny_cfg(tmp_path / "single", folder, epochs=3, lr=3e-5)).history
     assert [r["epoch"] for r in ddp] == [0, 1, 2]
     ckpt = load_checkpoint(tmp_path / "ddp" / "best.pt")
     assert ckpt.train_config["world_size"] == 2
     for a, b in zip(single, ddp):
-        # Same global batches; only the per-rank latent noise differs.
-        assert b["train_loss"] == pytest.approx(a["train_loss"], rel=0.1)
-        assert b["eval_ref"] == pytest.approx(a["eval_ref"], rel=0.15)
-    assert ddp[-1]["train_loss"] < ddp[0]["train_loss"]
+        # Same global batches, order and latent noise (dropout 0): equal up to float summation order.
+        assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-4)
+        assert b["eval_ref"] == pytest.approx(a["eval_ref"], rel=1e-4)
+    assert ddp[-1]["train_loss"] < 0.7 * ddp[0]["train_loss"]
 
 
 def _contact_error(ckpt_path: Path, ds: Dataset, masks: dict[str, np.ndarray]) -> float:
@@ -245,7 +248,9 @@ def test_current_lowers_the_crp_error_in_contact(episodes, tmp_path):
     errors = {}
     for layout in ("teleop", "teleop_no_current"):
         ds = build_dataset([folder], layout, eval_fraction=0.3)
-        result = train(tiny_cfg(tmp_path / layout, layout=layout, epochs=30), dataset=ds)
+        # kl_weight 1: with the paper's 1e-5 the training posterior can carry the answer, and with
+        # latent zero at evaluation the comparison would be about that shortcut, not the current.
+        result = train(tiny_cfg(tmp_path / layout, layout=layout, epochs=15, kl_weight=1.0), dataset=ds)
         errors[layout] = _contact_error(result.best_path, ds, masks)
     assert errors["teleop"] < 0.5 * errors["teleop_no_current"], errors
     assert math.isfinite(errors["teleop"])
