@@ -452,6 +452,14 @@ _MAIN = {
 }
 
 
+_ABOUT = {"agg": "the aggregation window", "kl_teleop": "the KL weight", "kl_policy": "the KL weight"}
+_ABOUT |= {
+    "horizon": "the horizon",
+    "bottle_hold": "current versus no current",
+    "card_pick": "current versus no current",
+}
+
+
 def _demos(unit: str, sizes: dict) -> int | None:
     name = _DATA[unit][0]
     try:
@@ -480,7 +488,7 @@ def explain(unit: str, table: Table | None, meta: dict) -> str:
             n = sum(s.n for s in stats)
             parts.append(
                 f"The model never reached '{_MAIN[unit]}' in any condition ({n} trials): it has not "
-                "learned the task, so these rows say nothing yet about current versus no current."
+                f"learned the task, so these rows say nothing yet about {_ABOUT.get(unit, 'current')}."
             )
     if table is not None and unit in ("cup_stack", "board_wipe"):
         key, better = ("deformed", "lower") if unit == "cup_stack" else ("success", "higher")
