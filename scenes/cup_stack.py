@@ -1,10 +1,16 @@
-"""`cup_stack` (LEAP): four foam cups; pick each and stack it on the first one.
+"""`cup_stack` (LEAP): foam cups; pick each and stack it on the previous one.
 
 Layout: the base cup stands on a coaster (a low, narrow stand) at the origin; the
-other three stand on thin posts in a row along world y (the posts, like the grasp
+other cups stand on thin posts in a row along world y (the posts, like the grasp
 scene's pedestals, let the LEAP thumb, which hangs ~12.5 cm under the wrist, clear the
 table). The operator moves the 6-DoF wrist and the hand: pick a cup, lift it above the
 stack, lower it onto the top cup, open, retreat, next cup.
+
+Simplification: the paper stacks four cups; this scene stacks three by default
+(`n_cups`, 2..4). A tower of solid foam-cup cylinders grows top-heavy and the scripted
+demonstrator completes a four-cup tower in only ~70 % of episodes (three: all of 10 seeds),
+which would make the demonstrator's demos, not the assistance mode, the limiting factor.
+Pass `n_cups=4` for the paper's count. `n_cups` is in the metrics.
 
 Everything in `metrics()` comes from simulation state:
   n_stacked:        cups in the tower on the coaster (the base counts), each resting
@@ -25,6 +31,7 @@ import numpy as np
 
 from scenes.base import Scene
 from scenes.grasp import (
+    CUP_SHIFT,
     DigitForceClosure,
     digit_synergy,
     pedestal_height,
@@ -33,9 +40,17 @@ from scenes.grasp import (
 )
 from scenes.objects import get_object
 from scenes.operators import Phase, PhaseOperator, Synergy
-from scenes.scene_utils import HandObjectScene, PlacedObject, add_object, quat_to_mat, yaw_quat
+from scenes.scene_utils import (
+    HandObjectScene,
+    PlacedObject,
+    add_object,
+    quat_from_axis_angle,
+    quat_mul,
+    quat_to_mat,
+    yaw_quat,
+)
 
-N_CUPS = 4
+N_CUPS = 3  # default tower height (see the module docstring)
 CUP = "foam_cup"
 ROW_Y = (0.0, 0.13, 0.26, -0.13)  # m, world y of the cups' start positions (base first)
 POST_RADIUS = 0.015  # m, the other cups' posts
@@ -49,20 +64,23 @@ TOUCH_GRACE = 0.2  # s
 
 
 class CupStackScene(HandObjectScene, Scene):
-    """Four foam cups; stack them on the first (base) cup."""
+    """`n_cups` foam cups; stack each on the previous one, on the base cup."""
 
     name = "cup_stack"
     hand_name = "leap"
     time_limit = 60.0
     object_name = CUP
 
-    def __init__(self, physics_hz: float = 600.0, noise: bool = True):
+    def __init__(self, physics_hz: float = 600.0, noise: bool = True, n_cups: int = N_CUPS):
+        if not 2 <= n_cups <= len(ROW_Y):
+            raise ValueError(f"cup_stack: n_cups must be in 2..{len(ROW_Y)}, got {n_cups}")
+        self.n_cups = int(n_cups)
         self.cup = get_object(CUP)
-        self.names = [f"cup{i}" for i in range(N_CUPS)]
-        self.stand_h = pedestal_height(self.cup)
+        self.names = [f"cup{i}" for i in range(self.n_cups)]
+        self.stand_h = pedestal_height(self.cup, CUP_SHIFT)
         self._build(physics_hz=physics_hz, noise=noise)
         self.stand_ids = [
-            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"stand{i}") for i in range(N_CUPS)
+            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"stand{i}") for i in range(self.n_cups)
         ]
 
     # --- building ---------------------------------------------------------------
@@ -155,7 +173,7 @@ class CupStackScene(HandObjectScene, Scene):
             elif self.touch_age[n] > TOUCH_GRACE:  # released at the stack: transport over
                 self.carry[n] = None
         self.n_stacked = self._tower()
-        if self.n_stacked == N_CUPS:
+        if self.n_stacked == self.n_cups:
             if self.stacked_since is None:
                 self.stacked_since = self.time
             if self.completed_at is None and self.time - self.stacked_since >= SETTLE:
@@ -172,7 +190,7 @@ class CupStackScene(HandObjectScene, Scene):
         return {
             "success": bool(success),
             "time_s": float(self.completed_at if success else self.time),
-            "n_cups": N_CUPS,
+            "n_cups": self.n_cups,
             "n_stacked": int(self.n_stacked),
             "n_deformed": int(n_def),
             "deformed": bool(n_def > 0),
@@ -190,7 +208,7 @@ def visible_tower(scene: CupStackScene, view: dict) -> int:
     """(cups a person sees standing in the tower, base included; the top cup's position (3,) m)."""
     base = np.asarray(view[f"{scene.names[0]}_pos"])
     count, top = 1, base
-    for k in range(1, N_CUPS):
+    for k in range(1, scene.n_cups):
         z = base[2] + 2 * scene.cup.half_height * k
         hits = [
             np.asarray(view[f"{n}_pos"])
@@ -204,18 +222,35 @@ def visible_tower(scene: CupStackScene, view: dict) -> int:
     return count, top
 
 
+def upright_carry(view: dict, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Wrist orientation (wxyz) that would stand the seen cup `name` upright, and the cup's offset
+    from the wrist (3,) m, world, once the wrist is turned so."""
+    w_pos, w_quat = np.asarray(view["wrist_pos"]), np.asarray(view["wrist_quat"])
+    axis = quat_to_mat(view[f"{name}_quat"])[:, 2]
+    if axis[2] < 0:  # a cylinder's axis has no up: take the one nearer world z
+        axis = -axis
+    turn = np.cross(axis, [0.0, 0.0, 1.0])
+    sin = np.linalg.norm(turn)
+    if sin < 1e-6:
+        return np.asarray(view[f"{name}_pos"]) - w_pos, w_quat
+    rot = quat_from_axis_angle(turn / sin, float(np.arctan2(sin, axis[2])))
+    off = quat_to_mat(rot) @ (np.asarray(view[f"{name}_pos"]) - w_pos)
+    return off, quat_mul(rot, w_quat)
+
+
 class StackOperator(PhaseOperator):
-    """Pick cups 1..3 in turn, lift above the tower, lower onto it, open, retreat."""
+    """Pick cups 1.. in turn, lift above the tower, turn the cup upright, lower onto it, open, retreat."""
 
     CLEAR = 0.03  # m, carried cup's bottom above the tower's top while moving over
     BACK = 0.03  # m, wrist backs off along its -x after releasing
+    DROP = 0.004  # m, the carried cup's bottom above the tower's top where the hand opens
 
     def setup(self, scene) -> None:
         super().setup(scene)
         self.next_cup = 1
 
     def plan(self, scene: CupStackScene, view: dict) -> list[Phase] | None:
-        if self.next_cup >= N_CUPS:
+        if self.next_cup >= scene.n_cups:
             return None
         name = scene.names[self.next_cup]
         self.next_cup += 1
@@ -226,16 +261,16 @@ class StackOperator(PhaseOperator):
         target = np.array([top[0], top[1], top[2] + 2 * cup.half_height])
         over = target + [0, 0, self.CLEAR + 0.005]
         lift = float(over[2] - pos[2])
-        phases = pick_phases(name, cup, pos, yaw, lift)
-        w_over, quat = top_grasp_wrist(over, cup, yaw)
-        w_place, _ = top_grasp_wrist(target + [0, 0, 0.004], cup, yaw)
+        phases = pick_phases(name, cup, pos, yaw, lift, CUP_SHIFT)
+        w_over, quat = top_grasp_wrist(over, cup, yaw, CUP_SHIFT)
+        w_place, _ = top_grasp_wrist(target + [0, 0, self.DROP], cup, yaw, CUP_SHIFT)
         self.target = target
         self.carried = name
         return phases + [
             Phase("carry_move", 1.8, w_over, quat, hand="hold", obj=name),
             Phase("carry_lower", 1.2, w_place, quat, hand="hold", obj=name),
-            Phase("release", 1.6, None, quat, hand="open", obj=name),
-            Phase("retreat", 0.6, None, quat, hand="pre"),
+            Phase("release", 1.6, None, None, hand="open", obj=name),
+            Phase("retreat", 0.6, None, None, hand="pre"),
             Phase("retreat_up", 1.0, None, quat, hand="pre"),
         ]
 
@@ -250,11 +285,17 @@ class StackOperator(PhaseOperator):
 
     def script(self, scene, view):
         ph = self.phase
-        if ph is not None and ph.name in ("carry_move", "carry_lower") and not self._phase_over():
-            # watch the carried cup, not the hand: aim so the cup itself lands on the tower
-            off = np.asarray(view[f"{self.carried}_pos"]) - np.asarray(view["wrist_pos"])
-            lift = self.CLEAR + 0.005 if ph.name == "carry_move" else 0.003
-            ph.wrist = self.target + [0, 0, lift] - off
+        if ph is not None and ph.name == "carry_move" and not self._phase_over():
+            # watch the carried cup, not the hand: turn the wrist so the cup hangs upright (it tilts
+            # in the grasp) and aim so the cup itself lands over the tower
+            self.off, ph.quat = upright_carry(view, self.carried)
+            self.carry_quat = ph.quat
+            ph.wrist = self.target + [0, 0, self.CLEAR + 0.005] - self.off
+        if ph is not None and ph.name == "carry_lower" and not self._phase_over():
+            # the cup's offset in the hand as seen before the descent: re-reading it while the cup
+            # touches down would follow the cup up the fingers and push the hand into the tower
+            ph.wrist = self.target + [0, 0, self.DROP] - self.off
+            ph.quat = self.carry_quat
         return super().script(scene, view)
 
 

@@ -57,6 +57,11 @@ TALL = 0.05  # m, half height above which an object is held by its top part only
 TALL_GRIP = 1.5  # x grip force on tall objects
 TIP_PINCH = (0.105, 0.06, -0.074)  # m, wrist frame
 PINCH_Z = -0.055  # m, small objects sit at least this deep under the palm (where thumb meets index)
+# A grasp can be shifted in the wrist frame (`shift`, m): cup_stack holds its cups further out and
+# a little lower (CUP_SHIFT), so the fingers' middle links wrap the far side instead of the
+# proximal links pressing on the rim (which tips the cup out of the grasp on the lift).
+CUP_SHIFT = (0.02, 0.0, -0.005)  # m, wrist frame
+NO_SHIFT = (0.0, 0.0, 0.0)
 
 
 def grip_target(obj: ObjectSpec) -> float:
@@ -74,18 +79,19 @@ def horizontal_radius(obj: ObjectSpec) -> float:
     return 0.5 * obj.grasp_width
 
 
-def grasp_center(obj: ObjectSpec) -> np.ndarray:
-    """(3,) m: where the object's axis point at its centre height sits in the wrist frame."""
+def grasp_center(obj: ObjectSpec, shift=NO_SHIFT) -> np.ndarray:
+    """(3,) m: where the object's axis point at its centre height sits in the wrist frame (+ shift)."""
     hh = obj.half_height
     if horizontal_radius(obj) < SMALL_RADIUS:
-        return np.array(TIP_PINCH)
+        return np.array(TIP_PINCH) + np.asarray(shift, dtype=np.float64)
     x = THUMB_FACE_X + THUMB_CLEAR + horizontal_radius(obj)
-    return np.array([x, GRASP_Y, min(-(PALM_BOTTOM + PALM_GAP + hh), PINCH_Z)])
+    c = np.array([x, GRASP_Y, min(-(PALM_BOTTOM + PALM_GAP + hh), PINCH_Z)])
+    return c + np.asarray(shift, dtype=np.float64)
 
 
-def pedestal_height(obj: ObjectSpec) -> float:
+def pedestal_height(obj: ObjectSpec, shift=NO_SHIFT) -> float:
     """m: height of the post the object stands on so the hanging thumb clears the table (0: none)."""
-    c = grasp_center(obj)
+    c = grasp_center(obj, shift)
     wrist_z_on_table = obj.half_height - c[2]  # object standing on the table
     need = THUMB_REACH + TABLE_CLEAR
     return float(max(0.0, need - wrist_z_on_table))
@@ -101,16 +107,20 @@ def grasp_yaw(obj: ObjectSpec, obj_quat: np.ndarray, jitter: float) -> float:
     return float(jitter)
 
 
-def top_grasp_wrist(obj_pos: np.ndarray, obj: ObjectSpec, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def top_grasp_wrist(
+    obj_pos: np.ndarray, obj: ObjectSpec, yaw: float = 0.0, shift=NO_SHIFT
+) -> tuple[np.ndarray, np.ndarray]:
     """Wrist pose (pos (3,) m, quat wxyz) for a palm-down grasp of an upright object centred at obj_pos."""
     quat = yaw_quat(yaw)
-    off = quat_to_mat(quat) @ grasp_center(obj)
+    off = quat_to_mat(quat) @ grasp_center(obj, shift)
     return np.asarray(obj_pos, dtype=np.float64) - off, quat
 
 
-def pick_phases(obj_name: str, obj: ObjectSpec, obj_pos: np.ndarray, yaw: float, lift: float) -> list[Phase]:
+def pick_phases(
+    obj_name: str, obj: ObjectSpec, obj_pos: np.ndarray, yaw: float, lift: float, shift=NO_SHIFT
+) -> list[Phase]:
     """Approach from above, descend, close, lift by `lift` m (world)."""
-    grasp, quat = top_grasp_wrist(obj_pos, obj, yaw)
+    grasp, quat = top_grasp_wrist(obj_pos, obj, yaw, shift)
     # high enough that the hanging thumb passes over the object's top on the way in
     clear = float(obj_pos[2]) + obj.half_height + THUMB_REACH + 0.03
     above = np.array([grasp[0], grasp[1], max(grasp[2] + 0.08, clear)])

@@ -151,7 +151,7 @@ def test_cup_stack_metrics_from_sim_state():
     scene = make_scene("cup_stack", 0)
     m = scene.metrics()
     assert CUP_STACK_KEYS <= set(m)
-    assert m["n_cups"] == 4 and m["n_stacked"] == 1 and not m["success"]
+    assert m["n_cups"] == scene.n_cups and m["n_stacked"] == 1 and not m["success"]
     _, quat = scene.hand.wrist_target()
     away = np.array([0.0, -0.45, 0.3])  # the open hand's thumb sticks out sideways: keep clear
     hold = SceneCommand(np.asarray(scene.hand.spec.open_pose, float), away, quat)
@@ -164,7 +164,7 @@ def test_cup_stack_metrics_from_sim_state():
     for _ in range(30):
         scene.step(hold)
     m = scene.metrics()
-    assert m["n_stacked"] == 4 and m["success"] and scene.done
+    assert m["n_stacked"] == scene.n_cups and m["success"] and scene.done
     assert m["n_deformed"] == 0 and m["n_grasp_failures"] == 0
 
 
@@ -177,3 +177,14 @@ def test_cup_stack_operators_exist_and_run():
             cmd = op.act(scene)
             scene.step(SceneCommand(scene.hand.spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
         assert np.all(np.isfinite(scene.data.qpos))
+
+
+def test_cup_stack_demonstrator_completes_the_tower():
+    """>= 90 % of 10 seeded episodes (the default three-cup tower), deforming no cup."""
+    scene = make_scene("cup_stack", 0)
+    op = make_operator("demonstrator", scene)
+    results = [run_episode(scene, op, seed=s)["metrics"] for s in range(10)]
+    wins = sum(m["success"] for m in results)
+    assert wins >= 9, [(m["n_stacked"], m["n_grasp_failures"]) for m in results]
+    assert all(m["n_stacked"] == m["n_cups"] for m in results if m["success"])
+    assert sum(m["deformed"] for m in results) <= 1
