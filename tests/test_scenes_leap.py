@@ -188,3 +188,23 @@ def test_cup_stack_demonstrator_completes_the_tower():
     assert wins >= 9, [(m["n_stacked"], m["n_grasp_failures"]) for m in results]
     assert all(m["n_stacked"] == m["n_cups"] for m in results if m["success"])
     assert sum(m["deformed"] for m in results) <= 1
+
+
+def test_cup_stack_novice_picks_cups_up_and_deforms_them():
+    """Plain retargeting: the novice is competent at moving (lifts cups) but squeezes too hard."""
+    scene = make_scene("cup_stack", 0)
+    op = make_operator("novice", scene)
+    lifted, deformed = [], []
+    for seed in range(3):
+        scene.reset(seed)
+        op.reset(scene, seed)
+        top = 0.0
+        while not scene.done:
+            cmd = op.act(scene)
+            scene.step(SceneCommand(scene.hand.spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
+            for n in scene.names[1:]:  # sim state: how high above its post a cup has been
+                top = max(top, float(scene.objects[n].pos(scene.data)[2] - scene.start[n][2]))
+        lifted.append(top > 0.03)
+        deformed.append(scene.metrics()["deformed"])
+    assert sum(lifted) >= 2, lifted
+    assert sum(deformed) >= 2, deformed
