@@ -138,7 +138,7 @@ class ModelPlan:
     name: str
     dataset: str
     layout: str
-    kl_weight: float = 1e-5
+    kl_weight: float | None = None  # None: the training preset's
     horizon: int = 10
 
 

@@ -65,7 +65,8 @@ class KeypointServer:
                     "pass allow_remote=True to accept keypoints from other machines"
                 )
             print(
-                f"WARNING: keypoint server listening on {host}:{port}; anyone who reaches it can drive the hand",
+                f"WARNING: keypoint server listening on {host}:{port}; "
+                "anyone who reaches it can drive the hand",
                 file=sys.stderr,
             )
         self.retargeter = retargeter

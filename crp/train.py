@@ -18,11 +18,11 @@ Files in `--out`:
     train_state.pt     model + optimizer + RNG + history for `--resume` (not a shipped checkpoint)
 
 Presets (`--preset`):
-    paper  300 epochs, lr 1e-4, batch 32, KL annealed over 100 epochs (the paper's table)
-    quick  30 epochs, lr 3e-4, batch 64, KL annealed over 10 epochs: sized so ~100 episodes of
+    paper  300 epochs, lr 1e-4, batch 32, KL 1e-5 annealed over 100 epochs (the paper's table)
+    quick  30 epochs, lr 3e-4, batch 64, KL 1.0 annealed over 10 epochs: sized so ~100 episodes of
            ~300 frames train in under 15 min on two CPU cores. The larger batch halves the
            per-sample overhead of small CPU matmuls; the higher lr makes up for fewer steps.
-Explicit `--epochs/--lr/--batch-size/--kl-anneal-epochs` override the preset.
+Explicit `--epochs/--lr/--batch-size/--kl-weight/--kl-anneal-epochs` override the preset.
 
 Scale-out: `torchrun --nproc_per_node N -m crp.train --data ...` runs DistributedDataParallel
 (gloo on CPU, NCCL on CUDA). `batch_size` is the global batch: every rank draws the same
@@ -62,11 +62,15 @@ class Preset:
     lr: float
     batch_size: int
     kl_anneal_epochs: int
+    kl_weight: float
 
 
 PRESETS: dict[str, Preset] = {
-    "paper": Preset(epochs=300, lr=1e-4, batch_size=32, kl_anneal_epochs=100),
-    "quick": Preset(epochs=30, lr=3e-4, batch_size=64, kl_anneal_epochs=10),
+    "paper": Preset(epochs=300, lr=1e-4, batch_size=32, kl_anneal_epochs=100, kl_weight=1e-5),
+    # KL 1.0, not the paper's 1e-5: on small sets the training posterior (which sees the future
+    # chunk) otherwise carries the answer and the held-out error, with latent zero, rises from
+    # the first epoch (crp/checkpoints/README.md has the measurements).
+    "quick": Preset(epochs=30, lr=3e-4, batch_size=64, kl_anneal_epochs=10, kl_weight=1.0),
 }
 
 
@@ -85,8 +89,8 @@ class Config:
     lr: float | None = None
     batch_size: int | None = None
     """global batch size (split across torchrun ranks)"""
-    kl_weight: float = 1e-5
-    """lambda_KL max (0 disables the KL term)"""
+    kl_weight: float | None = None
+    """lambda_KL max (0 disables the KL term; None: the preset's, paper 1e-5, quick 1.0)"""
     kl_anneal_epochs: int | None = None
     current_weight: float = 0.1
     """lambda_cur of the auxiliary current loss (layouts that observe current)"""
@@ -128,6 +132,7 @@ class Config:
             kl_anneal_epochs=self.kl_anneal_epochs
             if self.kl_anneal_epochs is not None
             else p.kl_anneal_epochs,
+            kl_weight=self.kl_weight if self.kl_weight is not None else p.kl_weight,
         )
 
 
@@ -487,7 +492,7 @@ def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
     try:
         for epoch in range(start, hp.epochs):
             t0 = time.perf_counter()
-            lam_kl = kl_weight_at(epoch, cfg.kl_weight, hp.kl_anneal_epochs)
+            lam_kl = kl_weight_at(epoch, hp.kl_weight, hp.kl_anneal_epochs)
             if bar is not None:
                 bar.set_description(f"epoch {epoch + 1}/{hp.epochs}")
             row = {"epoch": epoch}

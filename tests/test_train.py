@@ -131,6 +131,8 @@ def test_presets_follow_the_paper_table():
     assert (paper.epochs, paper.lr, paper.batch_size, paper.kl_anneal_epochs) == (300, 1e-4, 32, 100)
     quick = Config(preset="quick", epochs=7, lr=1e-3).hyper()
     assert (quick.epochs, quick.lr, quick.batch_size) == (7, 1e-3, PRESETS["quick"].batch_size)
+    assert paper.kl_weight == 1e-5 and quick.kl_weight == 1.0  # quick: see crp/checkpoints/README.md
+    assert Config(preset="paper", kl_weight=0.0).hyper().kl_weight == 0.0  # explicit beats the preset
 
 
 def test_layouts_with_current_train_the_current_head():
