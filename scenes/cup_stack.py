@@ -33,6 +33,7 @@ from scenes.base import Scene
 from scenes.grasp import (
     CUP_SHIFT,
     DigitForceClosure,
+    StallClosure,
     digit_synergy,
     pedestal_height,
     pick_phases,
@@ -311,12 +312,32 @@ class StackDemonstrator(StackOperator):
         self.closure.cap = 0.7 * scene.cup.yield_force
 
 
-class StackNovice(StackOperator):
+class StackVisual(StackOperator):
+    """Novice / skilled: the visual closure that waits to see the fingers stop (no force).
+
+    `gentle` (x the episode's closing rate): a skilled operator closes slowly on a cup it
+    knows is fragile, so the fingers press less far in before the stall is seen; `firm`
+    (closure units) is added to the overshoot so that the slower closure still holds the cup.
+    """
+
+    gentle = 1.0
+    firm = 0.0
+
+    def setup(self, scene) -> None:
+        super().setup(scene)
+        self.p["close_rate"] *= self.gentle
+        self.p["overshoot"] += self.firm
+        self.closure = StallClosure(self.synergy, self.p, self.dt)
+
+
+class StackNovice(StackVisual):
     name = "novice"
 
 
-class StackSkilled(StackOperator):
+class StackSkilled(StackVisual):
     name = "skilled"
+    gentle = 0.7
+    firm = 0.0
 
 
 OPERATORS = {"demonstrator": StackDemonstrator, "novice": StackNovice, "skilled": StackSkilled}

@@ -31,6 +31,7 @@ from scenes.operators import (
     PhaseOperator,
     Synergy,
     TaskOperator,
+    VisualClosure,
     leap_wrap_synergy,
     min_jerk,
 )
@@ -200,6 +201,49 @@ class DigitForceClosure(ClosureController):
         return self.s.copy()
 
 
+class StallClosure(VisualClosure):
+    """Novice / skilled: contact is where a finger joint is *seen to stop*, not where it lags.
+
+    The seen fingers always trail the command (servo lag plus the operator's reaction delay),
+    so a lag threshold fires in free space, and the synergy's closure as a whole keeps moving
+    on a soft object after the first link has touched. Here each closing joint's visible speed,
+    averaged over STALL_WINDOW s, is compared with the commanded closing speed: once every joint
+    has been seen to close freely (above STALL_RATE) the first one to fall below it marks the
+    contact; the goal is then the seen closure plus the operator's overshoot (VisualClosure).
+    """
+
+    STALL_WINDOW = 0.1  # s
+    STALL_RATE = 0.6  # x the commanded joint speed
+
+    def start(self, obj: str, s0: float = 0.0, target: float = 1.0) -> None:
+        super().start(obj, s0, target)
+        self.seen: list[np.ndarray] = []
+        self.moving = False
+
+    def update(self, scene, view: dict, dt: float) -> float:
+        if self.goal is not None:
+            return super().update(scene, view, dt)
+        self.t += dt
+        q = np.asarray(view["hand_q"], dtype=np.float64)
+        self.seen.append(q)
+        n = max(2, int(round(self.STALL_WINDOW / dt)) + 1)
+        d = self.synergy.direction
+        closing = np.abs(d) > 1e-9
+        if len(self.seen) >= n:
+            speed = (self.seen[-1] - self.seen[-n])[closing] / ((n - 1) * dt)
+            ratio = speed / (d[closing] * self.p["close_rate"])
+            self.moving = self.moving or bool(ratio.min() > self.STALL_RATE)
+            stalled = self.moving and bool(ratio.min() < self.STALL_RATE)
+        else:
+            stalled = False
+        if stalled or self.s > 2.0:
+            self.s_contact = self.synergy.closure_of(q)
+            self.goal = self.s_contact + self.p["overshoot"]
+        else:
+            self.s += self.p["close_rate"] * dt
+        return self.s
+
+
 class GraspScene(HandObjectScene, Scene):
     """Grasp-and-lift of one object of scenes.objects.OBJECTS."""
 
@@ -311,7 +355,11 @@ class GraspOperator(PhaseOperator):
         pos = np.asarray(view[f"{scene.object_name}_pos"])
         yaw = grasp_yaw(scene.obj, view[f"{scene.object_name}_quat"], float(self.rng.uniform(-0.15, 0.15)))
         lift = scene.lift_height * self.rng.uniform(1.5, 1.8)
-        return pick_phases(scene.object_name, scene.obj, pos, yaw, lift)
+        return pick_phases(scene.object_name, scene.obj, pos, yaw, lift, self.shift(scene))
+
+    def shift(self, scene) -> tuple[float, float, float]:
+        """m, wrist frame: how this operator shifts its grasp from `grasp_center`."""
+        return NO_SHIFT
 
     def setup(self, scene) -> None:
         super().setup(scene)
@@ -331,11 +379,26 @@ class GraspDemonstrator(GraspOperator):
             self.closure.cap = 0.7 * scene.obj.yield_force
 
 
-class GraspNovice(GraspOperator):
+class GraspVisual(GraspOperator):
+    """Novice / skilled: the visual closure that waits to see a finger stop (no force).
+
+    They hold the foam cup as cup_stack's operators do (CUP_SHIFT: further out, so the fingers
+    wrap the far side); without force feedback the centred grasp tips the cup out on the lift.
+    """
+
+    def shift(self, scene) -> tuple[float, float, float]:
+        return CUP_SHIFT if scene.object_name == "foam_cup" else NO_SHIFT
+
+    def setup(self, scene) -> None:
+        super().setup(scene)
+        self.closure = StallClosure(self.synergy, self.p, self.dt)
+
+
+class GraspNovice(GraspVisual):
     name = "novice"
 
 
-class GraspSkilled(GraspOperator):
+class GraspSkilled(GraspVisual):
     name = "skilled"
 
 
