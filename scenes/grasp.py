@@ -63,6 +63,8 @@ PINCH_Z = -0.055  # m, small objects sit at least this deep under the palm (wher
 # proximal links pressing on the rim (which tips the cup out of the grasp on the lift).
 CUP_SHIFT = (0.02, 0.0, -0.005)  # m, wrist frame
 NO_SHIFT = (0.0, 0.0, 0.0)
+# The grasp demonstrator's per-object shifts (m, wrist frame), found by lifting each over seeds.
+DEMO_SHIFT = {"water_bottle": (0.02, 0.0, -0.005), "band_aid": (0.0, 0.0, 0.01)}
 
 
 def grip_target(obj: ObjectSpec) -> float:
@@ -368,6 +370,9 @@ class GraspOperator(PhaseOperator):
 
 class GraspDemonstrator(GraspOperator):
     name = "demonstrator"
+
+    def shift(self, scene) -> tuple[float, float, float]:
+        return DEMO_SHIFT.get(scene.object_name, NO_SHIFT)
 
     def make_synergy(self, scene) -> Synergy:
         return digit_synergy(scene.hand.spec)

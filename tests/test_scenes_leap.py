@@ -56,9 +56,9 @@ def test_scene_simulates_10s_stably_under_random_commands(task, kwargs):
         assert CUP_STACK_KEYS <= set(metrics)
 
 
-# 10 seeds on 3 objects here (a fragile small one, a heavy one, a tall one) to keep the suite
+# 10 seeds on 5 objects here (a fragile small one, a heavy one, tall ones, a box) to keep the suite
 # fast; benchmarks/bench_scenes.py measures all ten objects over 20 seeds.
-@pytest.mark.parametrize("obj", ["grape", "apple", "water_sprayer_2"])
+@pytest.mark.parametrize("obj", ["grape", "apple", "water_sprayer_2", "band_aid", "water_bottle"])
 def test_grasp_demonstrator_lifts_objects(obj):
     scene = make_scene("grasp", 0, object=obj)
     op = make_operator("demonstrator", scene)
@@ -208,3 +208,13 @@ def test_cup_stack_novice_picks_cups_up_and_deforms_them():
         deformed.append(scene.metrics()["deformed"])
     assert sum(lifted) >= 2, lifted
     assert sum(deformed) >= 2, deformed
+
+
+@pytest.mark.parametrize("kind", ["novice", "skilled"])
+def test_visual_operators_lift_objects_under_plain_retargeting(kind):
+    """They see no force, but they can pick things up: they lift the apple and the foam cup."""
+    for obj in ("apple", "foam_cup"):
+        scene = make_scene("grasp", 0, object=obj)
+        op = make_operator(kind, scene)
+        lifts = [run_episode(scene, op, seed=s)["metrics"]["lift_height_m"] for s in range(3)]
+        assert sum(h > 0.04 for h in lifts) >= 2, (obj, lifts)
