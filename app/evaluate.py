@@ -186,7 +186,8 @@ def scene_problem(name: str) -> str | None:
 
 
 def kl_model(task: str, kl: float) -> str:
-    return f"{task}_current" if kl == 1e-5 else f"{task}_current_kl{kl:g}"
+    # always its own model: the main models train with the preset's KL weight, not the paper's 1e-5
+    return f"{task}_current_kl{kl:g}"
 
 
 def horizon_model(h: int) -> str:

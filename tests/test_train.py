@@ -203,9 +203,24 @@ def test_bad_runs_are_refused(episodes, tmp_path):
 def test_torchrun_two_processes_match_one(episodes, tmp_path):
     folder, _ = episodes
     common = [
-        "--data", str(folder), "--epochs", "3", "--lr", "3e-5", "--batch-size", "32", "--seed", "0",
-        "--device", "cpu", "--threads", "1", "--no-progress",
-    ]  # fmt: skip
+        "--data",
+        str(folder),
+        "--epochs",
+        "3",
+        "--lr",
+        "3e-5",
+        "--batch-size",
+        "32",
+        "--seed",
+        "0",
+        "--device",
+        "cpu",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--kl-anneal-epochs",
+        "2",
+    ]  # fmt: skip  (the same schedule as tiny_cfg's single-process run)
     for key, value in TINY.items():
         common += [f"--{key.replace('_', '-')}", str(value)]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
