@@ -9,6 +9,10 @@ Figures:
                                      with demonstrator_success_grasp_<object> per object
   demonstrator_deformed_grasp_foam_cup / novice_deformed_grasp_foam_cup: share of 20
                                      episodes that deformed the foam cup (plain retargeting)
+  <kind>_lifted_grasp_foam_cup:      novice / skilled: share of episodes that lifted the cup > 4 cm
+  cup_stack_n_cups:                  the tower height the cup_stack figures are for
+  <kind>_{deformed,grasp_failure,success}_cup_stack, <kind>_cups_deformed_cup_stack (per cup),
+  <kind>_mean_stacked_cup_stack:     novice / skilled over SEEDS // 2 episodes (plain retargeting)
 """
 
 from __future__ import annotations
@@ -72,15 +76,23 @@ def run() -> dict:
                 if obj == "foam_cup":
                     out["demonstrator_deformed_grasp_foam_cup"] = float(np.mean([x["deformed"] for x in m]))
             out["demonstrator_success_grasp"] = float(np.mean(rates))
-            novice = _success(make_scene("grasp", 0, object="foam_cup"), "novice")
-            out["novice_deformed_grasp_foam_cup"] = float(np.mean([x["deformed"] for x in novice]))
+            for kind in ("novice", "skilled"):
+                m = _success(make_scene("grasp", 0, object="foam_cup"), kind)
+                out[f"{kind}_deformed_grasp_foam_cup"] = float(np.mean([x["deformed"] for x in m]))
+                out[f"{kind}_lifted_grasp_foam_cup"] = float(np.mean([x["lift_height_m"] > 0.04 for x in m]))
         else:
             m = _success(scene, "demonstrator")
             out[f"demonstrator_success_{task}"] = float(np.mean([x["success"] for x in m]))
             if task == "cup_stack":
+                out["cup_stack_n_cups"] = int(m[0]["n_cups"])
                 out["demonstrator_deformed_cup_stack"] = float(np.mean([x["deformed"] for x in m]))
-                novice = _success(scene, "novice", seeds=max(1, SEEDS // 2))
-                out["novice_deformed_cup_stack"] = float(np.mean([x["deformed"] for x in novice]))
+                for kind in ("novice", "skilled"):
+                    v = _success(scene, kind, seeds=max(1, SEEDS // 2))
+                    for key in ("deformed", "grasp_failure", "success"):
+                        out[f"{kind}_{key}_cup_stack"] = float(np.mean([x[key] for x in v]))
+                    cups = sum(x["n_cups"] for x in v)
+                    out[f"{kind}_cups_deformed_cup_stack"] = sum(x["n_deformed"] for x in v) / cups
+                    out[f"{kind}_mean_stacked_cup_stack"] = float(np.mean([x["n_stacked"] for x in v]))
     return out
 
 
