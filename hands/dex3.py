@@ -130,6 +130,8 @@ class Dex3Hand(Hand):
         while self._poll() is None:
             if time.monotonic() > deadline:
                 self._closed = True
+                dp, self._dp, self._reader, self._writer = self._dp, None, None, None
+                t.release(dp)
                 raise HandError(
                     f"Dex3 {config.side}: no HandState_ on {self._where} within "
                     f"{config.connect_timeout_s:.1f} s (hand powered? right side, interface and domain?)"
@@ -227,6 +229,10 @@ class Dex3Hand(Hand):
         self._closed = True
         q = self._last_sent if self._last_sent is not None else np.zeros(t.N_MOTORS, dtype=np.float32)
         zeros = np.zeros(t.N_MOTORS)
-        for _ in range(self.config.safe_stop_repeats):
-            self._publish(q, zeros, zeros, timeout=True)
-            time.sleep(0.005)
+        try:
+            for _ in range(self.config.safe_stop_repeats):
+                self._publish(q, zeros, zeros, timeout=True)
+                time.sleep(0.005)
+        finally:
+            dp, self._dp, self._reader, self._writer = self._dp, None, None, None
+            t.release(dp)  # no DDS listener thread may outlive the hand

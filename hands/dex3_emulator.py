@@ -107,6 +107,8 @@ class Dex3Emulator:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        dp, self._dp, self._reader, self._writer = getattr(self, "_dp", None), None, None, None
+        t.release(dp)
 
     def __enter__(self) -> Dex3Emulator:
         return self.start() if self._thread is None else self

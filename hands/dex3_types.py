@@ -158,6 +158,19 @@ def dds_config(iface: str | None, peers: tuple[str, ...] = ()) -> str | None:
 _DOMAINS: dict[int, tuple[str | None, object]] = {}
 
 
+def release(participant) -> None:
+    """Delete a DomainParticipant and everything under it (readers, writers, listeners) now.
+
+    cyclonedds-python deletes entities only when their Python objects are
+    collected; a participant left to interpreter shutdown can have its
+    listener thread call into a half-finalised interpreter (a segfault at
+    exit). `Entity.__del__` is the library's own delete path and is safe to
+    run twice (it checks its registry), so calling it here is the explicit close.
+    """
+    if participant is not None:
+        participant.__del__()
+
+
 def open_domain(domain_id: int, config: str | None) -> None:
     """Configure DDS domain `domain_id` for this process (idempotent for the same config)."""
     from cyclonedds.domain import Domain
