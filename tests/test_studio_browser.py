@@ -3,8 +3,8 @@
 One studio (sim LEAP hand, Rerun served locally) and one browser are shared by
 the tests of this module; each test takes control back first. No CRP
 checkpoint ships yet, so the fixture writes an untrained one of the paper's
-size (the timing test needs its cost, not its skill). Screenshots for the
-README land in docs/img/.
+size (the timing test needs its cost, not its skill). Screenshots land in
+tests/artifacts/ (or $CAT_STUDIO_SCREENSHOTS, e.g. docs/img for the README).
 """
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ from app.telemetry import joint_paths
 from hands.spec import get_hand
 
 CHROMIUM = "/usr/bin/chromium"
-IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
+# Screenshots go to tests/artifacts/ (git-ignored); `CAT_STUDIO_SCREENSHOTS=docs/img make test`
+# refreshes the README's pictures instead.
+IMG = Path(__file__).resolve().parents[1] / os.environ.get("CAT_STUDIO_SCREENSHOTS", "tests/artifacts")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update"]
 ARGS.append("--no-first-run")
 
