@@ -353,3 +353,24 @@ class Telemetry:
                     level = "WARN" if text.startswith("WARNING") else "INFO"
                     sink.rec.log("events", rr.TextLog(text, level=level))
         self.sent += n
+
+
+# --- reading a saved recording back (tests, scripts) ------------------------------------------
+def rrd_chunks(path) -> dict[str, list]:
+    """entity path -> chunks of a saved .rrd, read with Rerun's own RrdReader."""
+    import rerun as rr
+
+    out: dict[str, list] = {}
+    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
+        out.setdefault(chunk.entity_path, []).append(chunk)
+    return out
+
+
+def scalar_values(chunks) -> np.ndarray:
+    """The Scalars values of one entity's chunks (as `rrd_chunks` returns them), in order."""
+    vals = []
+    for c in chunks:
+        batch = c.to_record_batch()
+        name = next(n for n in batch.schema.names if n.endswith("Scalars:scalars"))
+        vals += [v[0] for v in batch.column(name).to_pylist()]
+    return np.array(vals)

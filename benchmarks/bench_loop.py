@@ -34,39 +34,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def untrained_checkpoint(path: Path, spec, layout: str = "teleop") -> Path:
-    """A CRP checkpoint with random weights, the paper's model size and unit normalization."""
-    import torch
-
-    from crp.checkpoint import save_checkpoint
-    from crp.data import get_layout
-    from crp.model import CRPModel, ModelConfig
-
-    lay, n = get_layout(layout), spec.n_joints
-    mc = ModelConfig(obs_dim=lay.obs_dim(n), act_dim=lay.act_dim(n), n_current=n)
-    torch.manual_seed(0)
-    norm = {
-        "obs": {"lo": [-1.0] * mc.obs_dim, "hi": [1.0] * mc.obs_dim},
-        "action": {"lo": [float(x) for x in spec.lower], "hi": [float(x) for x in spec.upper]},
-        "current": {"lo": [-1.0] * n, "hi": [1.0] * n},
-    }
-    return save_checkpoint(
-        path,
-        model=CRPModel(mc),
-        normalization=norm,
-        layout=layout,
-        hand=spec.name,
-        joint_names=spec.joint_names,
-        manifest_hash="untrained",
-        train_config={},
-        epoch=0,
-        metrics={},
-    )
-
-
 def _checkpoint(spec, tmp: Path) -> tuple[Path, str]:
     from app.assist import CRP_CURRENT
     from app.studio import CHECKPOINT_DIR, find_checkpoints
+    from crp.checkpoint import untrained_checkpoint
 
     shipped = find_checkpoints(CHECKPOINT_DIR, spec)[CRP_CURRENT]
     if shipped:

@@ -236,3 +236,32 @@ def check_checkpoint(
         raise CheckpointMismatchError(
             f"checkpoint {ckpt.path} has observation layout {ckpt.layout!r}, expected {expect_layout!r}"
         )
+
+
+def untrained_checkpoint(path: str | Path, spec: HandSpec, layout: str = "teleop") -> Path:
+    """A CRP checkpoint with random weights (seed 0), the paper's model size and unit normalization.
+
+    For timing and plumbing (benchmarks, UI tests): inference cost does not depend on the weights.
+    """
+    from crp.data import get_layout  # crp.data does not import this module; kept local anyway
+
+    lay, n = get_layout(layout), spec.n_joints
+    mc = ModelConfig(obs_dim=lay.obs_dim(n), act_dim=lay.act_dim(n), n_current=n)
+    torch.manual_seed(0)
+    norm = {
+        "obs": {"lo": [-1.0] * mc.obs_dim, "hi": [1.0] * mc.obs_dim},
+        "action": {"lo": [float(x) for x in spec.lower], "hi": [float(x) for x in spec.upper]},
+        "current": {"lo": [-1.0] * n, "hi": [1.0] * n},
+    }
+    return save_checkpoint(
+        path,
+        model=CRPModel(mc),
+        normalization=norm,
+        layout=layout,
+        hand=spec.name,
+        joint_names=spec.joint_names,
+        manifest_hash="untrained",
+        train_config={},
+        epoch=0,
+        metrics={},
+    )

@@ -24,7 +24,8 @@ import pytest
 
 from app.assist import CRP_CURRENT, RETARGETING, CRPAssist
 from app.studio import Config, Studio, StudioError, find_checkpoints, scene_kwargs
-from app.telemetry import joint_paths
+from app.telemetry import joint_paths, rrd_chunks, scalar_values
+from crp.checkpoint import untrained_checkpoint
 from hands.spec import get_hand
 
 CHROMIUM = "/usr/bin/chromium"
@@ -72,37 +73,6 @@ def make_hand_and_scene():
         from hands.sim import SimHand
 
         return SimHand(get_hand("leap")), None
-
-
-def untrained_checkpoint(path: Path, spec, layout: str = "teleop") -> Path:
-    """A CRP checkpoint with random weights, the paper's model size and unit normalization."""
-    import torch
-
-    from crp.checkpoint import save_checkpoint
-    from crp.data import get_layout
-    from crp.model import CRPModel, ModelConfig
-
-    lay, n = get_layout(layout), spec.n_joints
-    mc = ModelConfig(obs_dim=lay.obs_dim(n), act_dim=lay.act_dim(n), n_current=n)
-    torch.manual_seed(0)
-    unit = {"lo": [-1.0] * mc.obs_dim, "hi": [1.0] * mc.obs_dim}
-    norm = {
-        "obs": unit,
-        "action": {"lo": [float(x) for x in spec.lower], "hi": [float(x) for x in spec.upper]},
-        "current": {"lo": [-1.0] * n, "hi": [1.0] * n},
-    }
-    return save_checkpoint(
-        path,
-        model=CRPModel(mc),
-        normalization=norm,
-        layout=layout,
-        hand=spec.name,
-        joint_names=spec.joint_names,
-        manifest_hash="untrained",
-        train_config={},
-        epoch=0,
-        metrics={},
-    )
 
 
 @pytest.fixture(scope="module")
@@ -184,25 +154,6 @@ def choose(page, label: str, option: str) -> None:
     """Pick `option` in the dropdown labelled `label` (a Mantine combobox, not a <select>)."""
     row(page, label).locator("input[role=combobox]").click()
     page.get_by_role("option", name=option, exact=True).click()
-
-
-def rrd_chunks(path) -> dict[str, list]:
-    """entity path -> chunks of a saved recording, read with Rerun's own RrdReader."""
-    import rerun as rr
-
-    out: dict[str, list] = {}
-    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
-        out.setdefault(chunk.entity_path, []).append(chunk)
-    return out
-
-
-def scalar_values(chunks) -> np.ndarray:
-    vals = []
-    for c in chunks:
-        batch = c.to_record_batch()
-        name = next(n for n in batch.schema.names if n.endswith("Scalars:scalars"))
-        vals += [v[0] for v in batch.column(name).to_pylist()]
-    return np.array(vals)
 
 
 def serve_folder(folder: Path) -> http.server.ThreadingHTTPServer:

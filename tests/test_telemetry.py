@@ -6,10 +6,17 @@ import threading
 
 import numpy as np
 import pytest
-import rerun as rr
 
 from app.loop import TickRecord
-from app.telemetry import CausalSmoother, Telemetry, TelemetryConfig, TelemetryError, joint_paths
+from app.telemetry import (
+    CausalSmoother,
+    Telemetry,
+    TelemetryConfig,
+    TelemetryError,
+    joint_paths,
+    rrd_chunks,
+    scalar_values,
+)
 from hands.base import HandState
 from hands.spec import get_hand
 
@@ -37,23 +44,6 @@ def record(spec, tick, events=()):
     )
 
 
-def read_rows(path) -> dict[str, list]:
-    """entity path -> list of record batches, via Rerun's RrdReader."""
-    out: dict[str, list] = {}
-    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
-        out.setdefault(chunk.entity_path, []).append(chunk)
-    return out
-
-
-def scalar_values(chunks) -> np.ndarray:
-    vals = []
-    for c in chunks:
-        batch = c.to_record_batch()
-        name = next(n for n in batch.schema.names if n.endswith("Scalars:scalars"))
-        vals += [v[0] for v in batch.column(name).to_pylist()]
-    return np.array(vals)
-
-
 @pytest.mark.parametrize("hand", ["leap", "dex3"])
 def test_saved_rrd_has_current_of_every_joint(tmp_path, hand):
     spec = get_hand(hand)
@@ -62,7 +52,7 @@ def test_saved_rrd_has_current_of_every_joint(tmp_path, hand):
     for t in range(12):
         tel.submit(record(spec, t, events=("mode: Retargeting -> CRP w/ current",) if t == 3 else ()))
     tel.close()
-    rows = read_rows(path)
+    rows = rrd_chunks(path)
     for j, (finger, joint) in enumerate(joint_paths(spec)):
         raw = scalar_values(rows[f"/hand/{finger}/current/{joint}/raw"])
         np.testing.assert_allclose(raw, j + np.arange(12))
@@ -88,7 +78,7 @@ def test_episode_rrd_kept_or_discarded(tmp_path):
     tel.end_episode(keep=False)
     tel.close()
     assert not (tmp_path / "gone.rrd.partial").exists() and not (tmp_path / "ep.rrd.partial").exists()
-    rows = read_rows(tmp_path / "ep.rrd")
+    rows = rrd_chunks(tmp_path / "ep.rrd")
     assert len(scalar_values(rows["/hand/index/current/index_pip/raw"])) == 5
 
 
