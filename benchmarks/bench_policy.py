@@ -16,42 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crp.checkpoint import save_checkpoint
-from crp.data import LAYOUTS, MinMax, Normalization
-from crp.model import CRPModel, ModelConfig
+from crp.checkpoint import untrained_checkpoint
 from crp.policy import CRPPolicy
 from hands.base import HandState
 from hands.spec import get_hand
 
 WARMUP, TICKS = 50, 600
-
-
-def _checkpoint(folder: Path, layout: str = "teleop", hand: str = "leap") -> Path:
-    spec, lay = get_hand(hand), LAYOUTS[layout]
-    n = spec.n_joints
-    cfg = ModelConfig(
-        obs_dim=lay.obs_dim(n), act_dim=lay.act_dim(n), n_current=n, use_current_head=lay.current
-    )
-    torch.manual_seed(0)
-    D, A = cfg.obs_dim, cfg.act_dim
-    norm = Normalization(
-        obs=MinMax(lo=-np.ones(D), hi=np.ones(D)),
-        action=MinMax(lo=spec.lower_array, hi=spec.upper_array),
-        current=MinMax(lo=-np.ones(n), hi=np.ones(n)),
-    )
-    assert A == n
-    return save_checkpoint(
-        folder / f"{hand}_{layout}.pt",
-        model=CRPModel(cfg),
-        normalization=norm.to_dict(),
-        layout=layout,
-        hand=spec.name,
-        joint_names=spec.joint_names,
-        manifest_hash="bench",
-        train_config={},
-        epoch=0,
-        metrics={},
-    )
 
 
 def _latencies_ms(policy: CRPPolicy, spec, seed: int = 0) -> np.ndarray:
@@ -76,7 +46,7 @@ def run() -> dict:
     torch.set_num_threads(1)
     spec = get_hand("leap")
     with tempfile.TemporaryDirectory() as tmp:
-        path = _checkpoint(Path(tmp))
+        path = untrained_checkpoint(Path(tmp) / "leap_teleop.pt", get_hand("leap"))
         fast = _latencies_ms(CRPPolicy.load(path), spec)
         eager = _latencies_ms(CRPPolicy.load(path, jit=False), spec)
     return {

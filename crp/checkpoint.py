@@ -246,7 +246,9 @@ def untrained_checkpoint(path: str | Path, spec: HandSpec, layout: str = "teleop
     from crp.data import get_layout  # crp.data does not import this module; kept local anyway
 
     lay, n = get_layout(layout), spec.n_joints
-    mc = ModelConfig(obs_dim=lay.obs_dim(n), act_dim=lay.act_dim(n), n_current=n)
+    mc = ModelConfig(
+        obs_dim=lay.obs_dim(n), act_dim=lay.act_dim(n), n_current=n, use_current_head=lay.current
+    )
     torch.manual_seed(0)
     norm = {
         "obs": {"lo": [-1.0] * mc.obs_dim, "hi": [1.0] * mc.obs_dim},
