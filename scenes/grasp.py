@@ -64,7 +64,9 @@ PINCH_Z = -0.055  # m, small objects sit at least this deep under the palm (wher
 CUP_SHIFT = (0.02, 0.0, -0.005)  # m, wrist frame
 NO_SHIFT = (0.0, 0.0, 0.0)
 # The grasp demonstrator's per-object shifts (m, wrist frame), found by lifting each over seeds.
-DEMO_SHIFT = {"water_bottle": (0.02, 0.0, -0.005), "band_aid": (0.0, 0.0, 0.01)}
+# The foam cup is held as cup_stack holds it: centred, the proximal links press the rim and the
+# cup tips out of the grasp on the lift (9 of 20 seeds failed); with CUP_SHIFT 20 of 20 lift.
+DEMO_SHIFT = {"water_bottle": (0.02, 0.0, -0.005), "band_aid": (0.0, 0.0, 0.01), "foam_cup": CUP_SHIFT}
 
 
 def grip_target(obj: ObjectSpec) -> float:
@@ -370,9 +372,12 @@ class GraspOperator(PhaseOperator):
 
 class GraspDemonstrator(GraspOperator):
     name = "demonstrator"
+    # m, wrist frame, per object; an instance may be given its own map before its first act()
+    # (tests/test_scenes_leap.py presses the cup's padded wall with a lower grasp than the lift's)
+    shifts: dict = DEMO_SHIFT
 
     def shift(self, scene) -> tuple[float, float, float]:
-        return DEMO_SHIFT.get(scene.object_name, NO_SHIFT)
+        return self.shifts.get(scene.object_name, NO_SHIFT)
 
     def make_synergy(self, scene) -> Synergy:
         return digit_synergy(scene.hand.spec)

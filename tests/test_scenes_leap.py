@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -58,7 +59,7 @@ def test_scene_simulates_10s_stably_under_random_commands(task, kwargs):
 
 # 10 seeds on 5 objects here (a fragile small one, a heavy one, tall ones, a box) to keep the suite
 # fast; benchmarks/bench_scenes.py measures all ten objects over 20 seeds.
-@pytest.mark.parametrize("obj", ["grape", "apple", "water_sprayer_2", "band_aid", "water_bottle"])
+@pytest.mark.parametrize("obj", ["foam_cup", "grape", "apple", "water_sprayer_2", "band_aid", "water_bottle"])
 def test_grasp_demonstrator_lifts_objects(obj):
     scene = make_scene("grasp", 0, object=obj)
     op = make_operator("demonstrator", scene)
@@ -100,11 +101,44 @@ def test_fragile_deformation_is_visible_and_permanent():
     np.testing.assert_allclose(scene.model.geom_rgba[b.geoms], d.base_rgba)
 
 
-def press_slope(obj: str) -> float:
-    """mA/rad: index MCP current vs measured position while pressing deeper into a held object."""
+# The foam cup's wall is padded (soft) but its rim is the rigid core. The demonstrator lifts the cup
+# with CUP_SHIFT, where the index's proximal link lies on the rim: pressing there measures the rim.
+# So the press grasps the cup 1 cm lower than the lift grasp, where the index meets the padded wall
+# only, and the test checks that the pressed finger's force lands on the pads. (water_sprayer_1 is
+# pressed in its lift grasp, where the index meets mostly its core: ~4 % of the force on its pads.)
+WALL_PRESS_SHIFT = {"foam_cup": (0.0, 0.0, -0.01)}
+
+
+def index_force_on(scene, obj: str) -> tuple[float, float]:
+    """N: normal force of the index finger's links on the object's (pads, core), from sim contacts."""
+    m, d = scene.model, scene.data
+    b = scene.bound
+    pads = set(b.geoms.tolist()) - {b.core_geom}
+    index = {
+        g
+        for g in range(m.ngeom)
+        if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("index")
+    }
+    f6 = np.zeros(6)
+    on = [0.0, 0.0]
+    for i in range(d.ncon):
+        g1, g2 = (int(g) for g in d.contact.geom[i])
+        other = g2 if g1 in index else g1 if g2 in index else None
+        if other is None or other not in b.geoms:
+            continue
+        mujoco.mj_contactForce(m, d, i, f6)
+        on[0 if other in pads else 1] += f6[0]
+    return on[0], on[1]
+
+
+def press_slope(obj: str) -> tuple[float, float]:
+    """(mA/rad, pad share): index MCP current vs measured position while pressing deeper into a
+    held object, and the share of the index's contact force on the object's pads during the press."""
     scene = make_scene("grasp", 0, object=obj, noise=False)
     op = make_operator("demonstrator", scene)
     op.reset(scene, 0)
+    if obj in WALL_PRESS_SHIFT:
+        op.impl.shifts = WALL_PRESS_SHIFT
     spec = scene.hand.spec
     cmd = None
     for _ in range(int(6.0 * spec.control_hz)):
@@ -115,7 +149,7 @@ def press_slope(obj: str) -> float:
     else:
         raise AssertionError(f"{obj}: the demonstrator never settled its grasp")
     j = spec.joint_index("index_mcp_fwd")
-    qs, currents = [], []
+    qs, currents, pad_n, core_n = [], [], 0.0, 0.0
     for k in range(5):
         q = np.asarray(cmd.q_cmd, dtype=np.float64).copy()
         q[j] += 0.04 * k
@@ -125,15 +159,21 @@ def press_slope(obj: str) -> float:
             if t >= 8:
                 st = scene.hand.read()
                 samples.append((st.q[j], st.current[j]))
+                on_pads, on_core = index_force_on(scene, obj)
+                pad_n, core_n = pad_n + on_pads, core_n + on_core
         qs.append(np.mean([s[0] for s in samples]))
         currents.append(np.mean([s[1] for s in samples]))
-    return float(np.polyfit(qs, currents, 1)[0])
+    share = pad_n / (pad_n + core_n) if pad_n + core_n > 0 else 0.0
+    return float(np.polyfit(qs, currents, 1)[0]), share
 
 
 def test_measured_current_position_slopes_order_as_stiffness():
     objs = ["foam_cup", "water_sprayer_1", "steel_ruler"]  # 150, 800 N/m, rigid
-    slopes = [press_slope(o) for o in objs]
-    assert slopes[0] < slopes[1] < slopes[2], dict(zip(objs, slopes))
+    measured = {o: press_slope(o) for o in objs}
+    slopes = [measured[o][0] for o in objs]
+    assert slopes[0] < slopes[1] < slopes[2], measured
+    # the cup's slope is its padded wall's, not its rigid rim's
+    assert measured["foam_cup"][1] > 0.9, measured
 
 
 def test_grasp_success_comes_from_sim_state_not_intent():
