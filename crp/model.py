@@ -23,6 +23,60 @@ from torch import nn
 
 from crp.errors import CheckpointError
 
+_DROP_BITS = 15  # resolution of `fast_dropout`'s drop probability: multiples of 2**-15
+
+
+def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Inverted dropout with a cheaper mask than `torch.nn.functional.dropout` (training only).
+
+    Not bit-identical to torch's dropout: the mask comes from 15-bit integers cut from one 64-bit
+    draw per four elements of torch's global generator (CPU `bernoulli_` costs ~15 % of a training
+    step), so the drop probability is `p` rounded to a multiple of 2**-15 (0.1 -> 0.1000061), and the
+    kept values are scaled by 1 / (1 - that probability), so the expectation is still `x`.
+    """
+    if p <= 0.0:
+        return x
+    n = x.numel()
+    thr = round(p * (1 << _DROP_BITS))
+    raw = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_()
+    bits = raw.view(torch.int16)[:n].view(x.shape)
+    keep = (bits & ((1 << _DROP_BITS) - 1)) >= thr
+    mask = keep.to(x.dtype).mul_((1 << _DROP_BITS) / ((1 << _DROP_BITS) - thr))
+    return x * mask
+
+
+class FastDropoutEncoderLayer(nn.TransformerEncoderLayer):
+    """`nn.TransformerEncoderLayer` (same parameters and names) whose training forward uses
+    `fast_dropout` for its four dropouts (attention weights, feed-forward, both residual branches).
+
+    Only the training path changes: eval and tracing use torch's layer (and its fast path) as is.
+    Needs post-norm, ReLU, batch_first, no masks: the configuration `CRPModel` builds.
+    """
+
+    def _sa_block(self, x, attn_mask, key_padding_mask, is_causal=False):
+        p = self.dropout1.p
+        if not self.training or p <= 0.0 or attn_mask is not None or key_padding_mask is not None:
+            return super()._sa_block(x, attn_mask, key_padding_mask, is_causal)
+        attn = self.self_attn
+        B, T, d = x.shape
+        h = attn.num_heads
+        qkv = nn.functional.linear(x, attn.in_proj_weight, attn.in_proj_bias)
+        q, k, v = qkv.view(B, T, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # (B, h, T, d/h) each
+        scores = (q @ k.transpose(-2, -1)) * (d // h) ** -0.5
+        # softmax written out: torch's kernel is ~2x slower (fwd + bwd) on rows of only K entries
+        w = (scores - scores.amax(dim=-1, keepdim=True)).exp()
+        w = w / w.sum(dim=-1, keepdim=True)
+        w = fast_dropout(w, attn.dropout)
+        y = (w @ v).transpose(1, 2).reshape(B, T, d)
+        return fast_dropout(attn.out_proj(y), p)
+
+    def _ff_block(self, x):
+        p = self.dropout.p
+        if not self.training or p <= 0.0:
+            return super()._ff_block(x)
+        y = self.linear2(fast_dropout(self.activation(self.linear1(x)), p))
+        return fast_dropout(y, self.dropout2.p)
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -148,7 +202,7 @@ class CRPModel(nn.Module):
         self.z_proj = nn.Linear(cfg.feature_dim, cfg.d_model)
         self.style_proj = nn.Linear(cfg.latent_dim, cfg.d_model)
         self.pos = nn.Parameter(torch.randn(cfg.K, cfg.d_model) * 0.02)
-        layer = nn.TransformerEncoderLayer(
+        layer = FastDropoutEncoderLayer(
             cfg.d_model,
             cfg.n_heads,
             dim_feedforward=cfg.ff_dim,

@@ -331,7 +331,7 @@ def _train_epoch(model, ddp_model, opt, data, global_batch, lam_kl, cfg, use_cur
         opt.zero_grad(set_to_none=True)
         loss.backward()
         # After DDP's all-reduce every rank holds the same gradients, so all ranks stop together.
-        gnorm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+        gnorm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None], foreach=True)
         if not torch.isfinite(gnorm):
             raise TrainError(
                 f"loss became non-finite at epoch {epoch} step {step}: rank {d.rank} ref "
@@ -464,7 +464,9 @@ def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
     )
     torch.manual_seed(cfg.seed)
     model = CRPModel(model_cfg).to(d.device)
-    opt = torch.optim.AdamW(model.parameters(), lr=hp.lr, weight_decay=cfg.weight_decay)
+    # fused: one kernel per parameter for the whole AdamW update (same update rule, CPU and CUDA)
+    # instead of ~10 small ops per parameter per step.
+    opt = torch.optim.AdamW(model.parameters(), lr=hp.lr, weight_decay=cfg.weight_decay, fused=True)
     start, history, best = 0, [], {"eval_ref": math.inf, "epoch": -1}
     if cfg.resume:
         start, history, best = _load_train_state(out, model, opt)

@@ -7,9 +7,17 @@ import math
 import pytest
 import torch
 
+import crp.model
 from crp.data import LAYOUTS
 from crp.errors import CheckpointError
-from crp.model import CRPModel, ModelConfig, count_parameters, kl_divergence
+from crp.model import (
+    CRPModel,
+    FastDropoutEncoderLayer,
+    ModelConfig,
+    count_parameters,
+    fast_dropout,
+    kl_divergence,
+)
 from hands.spec import get_hand
 
 torch.set_num_threads(1)
@@ -111,3 +119,44 @@ def test_config_validation_and_round_trip():
         ModelConfig(obs_dim=4, act_dim=2, n_current=2, conv_kernel=4)
     with pytest.raises(ValueError, match="n_current"):
         ModelConfig(obs_dim=4, act_dim=2, n_current=0)
+
+
+def test_fast_dropout_drops_p_and_keeps_the_expectation():
+    torch.manual_seed(0)
+    x = torch.rand(200_000) + 0.5
+    y = fast_dropout(x, 0.1)
+    dropped = y == 0
+    assert abs(dropped.float().mean().item() - 0.1) < 0.005
+    p_q = round(0.1 * 2**15) / 2**15
+    assert torch.allclose(y[~dropped], x[~dropped] / (1 - p_q))
+    assert abs(y.mean().item() - x.mean().item()) < 0.01
+    assert fast_dropout(x, 0.0) is x
+    # fresh masks per call, reproducible from torch's global generator
+    torch.manual_seed(3)
+    a, b = fast_dropout(x[:1000], 0.5), fast_dropout(x[:1000], 0.5)
+    torch.manual_seed(3)
+    assert not torch.equal(a, b) and torch.equal(a, fast_dropout(x[:1000], 0.5))
+    # every element of an odd-sized tensor gets its own mask bit (the tail past the last 4 too)
+    odd = fast_dropout(torch.ones(3, 7, 5), 0.5)
+    assert odd.shape == (3, 7, 5) and 0 < (odd == 0).sum() < odd.numel()
+
+
+def test_fast_dropout_layer_is_torchs_layer_apart_from_the_masks(monkeypatch):
+    torch.manual_seed(0)
+    ours = FastDropoutEncoderLayer(16, 4, dim_feedforward=32, dropout=0.1, batch_first=True)
+    ref = torch.nn.TransformerEncoderLayer(16, 4, dim_feedforward=32, dropout=0.0, batch_first=True)
+    ref.load_state_dict(ours.state_dict())  # same parameter names and shapes
+    x = torch.randn(3, 10, 16)
+    monkeypatch.setattr(crp.model, "fast_dropout", lambda t, p: t)  # masks off: the math must agree
+    xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+    a, b = ours.train()(xa), ref.train()(xb)
+    assert torch.allclose(a, b, atol=1e-5)
+    a.pow(2).sum().backward()
+    b.pow(2).sum().backward()
+    assert torch.allclose(xa.grad, xb.grad, atol=1e-5)
+    for (name, pa), pb in zip(ours.named_parameters(), ref.parameters(), strict=True):
+        assert torch.allclose(pa.grad, pb.grad, atol=1e-5), name
+    monkeypatch.undo()
+    # with masks, training outputs vary; eval is torch's deterministic layer
+    assert not torch.allclose(ours.train()(x), ours(x))
+    assert torch.allclose(ours.eval()(x), ref.eval()(x), atol=1e-5)
