@@ -23,25 +23,26 @@ from torch import nn
 
 from crp.errors import CheckpointError
 
-_DROP_BITS = 15  # resolution of `fast_dropout`'s drop probability: multiples of 2**-15
+_DROP_BITS = 16  # resolution of `fast_dropout`'s drop probability: multiples of 2**-16
 
 
 def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
     """Inverted dropout with a cheaper mask than `torch.nn.functional.dropout` (training only).
 
-    Not bit-identical to torch's dropout: the mask comes from 15-bit integers cut from one 64-bit
-    draw per four elements of torch's global generator (CPU `bernoulli_` costs ~15 % of a training
-    step), so the drop probability is `p` rounded to a multiple of 2**-15 (0.1 -> 0.1000061), and the
-    kept values are scaled by 1 / (1 - that probability), so the expectation is still `x`.
+    Not bit-identical to torch's dropout: the mask compares 16-bit integers, four cut from each
+    full-range 64-bit draw of torch's global generator (CPU `bernoulli_` draws one per element and
+    cost ~15 % of a training step), so the drop probability is `p` rounded to a multiple of 2**-16
+    (0.1 -> 0.1000061), and the kept values are scaled by 1 / (1 - that probability), so the
+    expectation is still `x`.
     """
     if p <= 0.0:
         return x
     n = x.numel()
     thr = round(p * (1 << _DROP_BITS))
-    raw = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_()
-    bits = raw.view(torch.int16)[:n].view(x.shape)
-    keep = (bits & ((1 << _DROP_BITS) - 1)) >= thr
-    mask = keep.to(x.dtype).mul_((1 << _DROP_BITS) / ((1 << _DROP_BITS) - thr))
+    raw = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_(-(2**63), None)
+    bits = raw.view(torch.int16)[:n].view(x.shape)  # uniform over all of int16
+    keep = bits >= thr - (1 << (_DROP_BITS - 1))
+    mask = keep.view(torch.uint8).to(x.dtype).mul_((1 << _DROP_BITS) / ((1 << _DROP_BITS) - thr))
     return x * mask
 
 

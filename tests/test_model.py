@@ -127,7 +127,7 @@ def test_fast_dropout_drops_p_and_keeps_the_expectation():
     y = fast_dropout(x, 0.1)
     dropped = y == 0
     assert abs(dropped.float().mean().item() - 0.1) < 0.005
-    p_q = round(0.1 * 2**15) / 2**15
+    p_q = round(0.1 * 2**16) / 2**16
     assert torch.allclose(y[~dropped], x[~dropped] / (1 - p_q))
     assert abs(y.mean().item() - x.mean().item()) < 0.01
     assert fast_dropout(x, 0.0) is x
