@@ -1,9 +1,10 @@
 """The studio end to end in real headless Chromium (Playwright sync API).
 
 One studio (sim LEAP hand, Rerun served locally) and one browser are shared by
-the tests of this module; each test takes control back first. No CRP
-checkpoint ships yet, so the fixture writes an untrained one of the paper's
-size (the timing test needs its cost, not its skill). Screenshots land in
+the tests of this module; each test takes control back first. The fixture
+points the studio at its own folder with an untrained checkpoint of the paper's
+size (the timing test needs its cost, not its skill), so the shipped ones in
+crp/checkpoints/ do not change what these tests see. Screenshots land in
 tests/artifacts/ (or $CAT_STUDIO_SCREENSHOTS, e.g. docs/img for the README).
 """
 
