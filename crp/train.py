@@ -112,15 +112,15 @@ class Config:
     threads: int | None = None
     """torch CPU threads per process (None: torch's default)"""
     progress: bool = True
-    # model size (defaults: the paper's table)
-    feature_dim: int = 64
-    d_model: int = 128
-    n_layers: int = 4
-    n_heads: int = 4
-    ff_dim: int = 512
-    dropout: float = 0.1
-    latent_dim: int = 32
-    conv_channels: int = 64
+    # model size (defaults: crp.model.ModelConfig's, the paper's table)
+    feature_dim: int = ModelConfig.feature_dim
+    d_model: int = ModelConfig.d_model
+    n_layers: int = ModelConfig.n_layers
+    n_heads: int = ModelConfig.n_heads
+    ff_dim: int = ModelConfig.ff_dim
+    dropout: float = ModelConfig.dropout
+    latent_dim: int = ModelConfig.latent_dim
+    conv_channels: int = ModelConfig.conv_channels
 
     def hyper(self) -> Preset:
         """The preset with explicit overrides applied."""

@@ -130,8 +130,7 @@ class Dex3Hand(Hand):
         while self._poll() is None:
             if time.monotonic() > deadline:
                 self._closed = True
-                dp, self._dp, self._reader, self._writer = self._dp, None, None, None
-                t.release(dp)
+                self._release_dds()
                 raise HandError(
                     f"Dex3 {config.side}: no HandState_ on {self._where} within "
                     f"{config.connect_timeout_s:.1f} s (hand powered? right side, interface and domain?)"
@@ -222,6 +221,12 @@ class Dex3Hand(Hand):
         self.stats["ticks"] += 1
         return q32.astype(np.float64)
 
+    def _release_dds(self) -> None:
+        """Delete the participant (and its reader, writer and listener): no DDS listener thread
+        may outlive the hand."""
+        dp, self._dp, self._reader, self._writer = self._dp, None, None, None
+        t.release(dp)
+
     def close(self) -> None:
         """Safe stop: timeout bit set and kp = kd = 0 on every motor (sent a few times: best effort QoS)."""
         if self._closed:
@@ -234,5 +239,4 @@ class Dex3Hand(Hand):
                 self._publish(q, zeros, zeros, timeout=True)
                 time.sleep(0.005)
         finally:
-            dp, self._dp, self._reader, self._writer = self._dp, None, None, None
-            t.release(dp)  # no DDS listener thread may outlive the hand
+            self._release_dds()
