@@ -19,7 +19,9 @@ Everything in `metrics()` comes from simulation state:
   time_s:           first time the tower was complete and released, else the time at the end
   n_deformed:       cups with a permanent set (scene_utils.Deformation); `deformed`: any
   n_grasp_failures: transports that ended in a drop (a lifted cup lost the hand away from the
-                    stack) or a slip (it moved > SLIP_TOL in the wrist frame while carried);
+                    stack) or a slip: the cup slid > SLIP_TOL along its axis through the hand
+                    links that held it at pickup (`grip_shift`). A cup that only pivots
+                    about the grip or turns about its own axis has not slipped;
                     `grasp_failure`: any
 Done at success (after SETTLE s) or at `time_limit`.
 """
@@ -115,7 +117,9 @@ class CupStackScene(HandObjectScene, Scene):
             self.objects[name].set_pose(self.data, pos, yaw_quat(rng.uniform(-np.pi, np.pi)))
             self.start[name] = pos
         self.touch_age = {n: 1e9 for n in self.names}
-        self.carry = {n: None for n in self.names}  # wrist-frame position at pickup while carried
+        self.carry = {
+            n: None for n in self.names
+        }  # (links, their heights on the cup) at pickup while carried
         self.failed = {n: 0 for n in self.names}
         self.armed = {n: True for n in self.names}
         self.n_grasp_failures = 0
@@ -150,6 +154,43 @@ class CupStackScene(HandObjectScene, Scene):
             level += 1
         return count
 
+    def touching_links(self, name: str) -> np.ndarray:
+        """Hand bodies in contact with cup `name` now."""
+        d, n = self.data, self.data.ncon
+        if n == 0:
+            return np.zeros(0, int)
+        geom = d.contact.geom[:n]
+        b1, b2 = self.model.geom_bodyid[geom[:, 0]], self.model.geom_bodyid[geom[:, 1]]
+        cup = self.objects[name].bodies
+        links = np.concatenate([b1[np.isin(b2, cup)], b2[np.isin(b1, cup)]])
+        return np.unique(links[np.isin(links, self.hand_bodies)])
+
+    def link_heights(self, name: str, links: np.ndarray) -> np.ndarray:
+        """m, heights of hand bodies `links` along cup `name`'s axis, from its centre."""
+        b = self.objects[name]
+        axis = quat_to_mat(b.quat(self.data))[:, 2]
+        return (self.data.xpos[links] - b.pos(self.data)) @ axis
+
+    def on_other_cup(self, name: str) -> bool:
+        """Does cup `name` touch another cup (it has been set down on the tower)?"""
+        d, n = self.data, self.data.ncon
+        if n == 0:
+            return False
+        mine = self.objects[name].bodies
+        others = np.concatenate([self.objects[o].bodies for o in self.names if o != name])
+        b1 = self.model.geom_bodyid[d.contact.geom[:n, 0]]
+        b2 = self.model.geom_bodyid[d.contact.geom[:n, 1]]
+        return bool(
+            np.any((np.isin(b1, mine) & np.isin(b2, others)) | (np.isin(b2, mine) & np.isin(b1, others)))
+        )
+
+    def grip_shift(self, name: str) -> float:
+        """m, how far the cup has slid along its axis through the links that held it at pickup (the
+        median over them). Pivoting about the grip, turning about its own axis (which nobody sees on
+        a round cup) and re-closing fingers leave it near zero."""
+        links, heights = self.carry[name]
+        return float(np.median(self.link_heights(name, links) - heights))
+
     def _update(self) -> None:
         self._check_finite()
         for n in self.names:
@@ -160,13 +201,19 @@ class CupStackScene(HandObjectScene, Scene):
             if self.touch_age[n] > TOUCH_GRACE:
                 self.armed[n] = True  # the hand let go: the next lift is a new transport
             if self.carry[n] is None:
-                if lifted and self.touch_age[n] == 0.0 and self.armed[n]:
-                    self.carry[n] = self.in_wrist_frame(n)
+                links = (
+                    self.touching_links(n) if lifted and self.touch_age[n] == 0.0 and self.armed[n] else ()
+                )
+                if len(links):
+                    self.carry[n] = (links, self.link_heights(n, links))
                     self.armed[n] = False
+                continue
+            if self.on_other_cup(n):  # set down on the tower: what the hand does now is the release
+                self.carry[n] = None
                 continue
             # in transport: a drop (hand lost away from the stack) or a slip ends it as a failure
             dropped = self.touch_age[n] > TOUCH_GRACE and not near_stack
-            slipped = np.linalg.norm(self.in_wrist_frame(n) - self.carry[n]) > SLIP_TOL and not near_stack
+            slipped = abs(self.grip_shift(n)) > SLIP_TOL and not near_stack
             if dropped or slipped:
                 self.n_grasp_failures += 1
                 self.failed[n] += 1

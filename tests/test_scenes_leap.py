@@ -9,7 +9,7 @@ import pytest
 from app.rollout import run_episode
 from scenes import make_operator, make_scene
 from scenes.base import SceneCommand
-from scenes.scene_utils import RED
+from scenes.scene_utils import RED, quat_from_axis_angle, quat_mul, quat_to_mat
 
 CUP_STACK_KEYS = {
     "success",
@@ -206,6 +206,43 @@ def test_cup_stack_metrics_from_sim_state():
     m = scene.metrics()
     assert m["n_stacked"] == scene.n_cups and m["success"] and scene.done
     assert m["n_deformed"] == 0 and m["n_grasp_failures"] == 0
+
+
+def _carrying(seed: int):
+    """The demonstrator's cup_stack episode `seed`, stopped while it carries cup1 over to the tower."""
+    scene = make_scene("cup_stack", 0)
+    op = make_operator("demonstrator", scene)
+    scene.reset(seed)
+    op.reset(scene, seed)
+    while not (scene.carry["cup1"] is not None and op.phase is not None and op.phase.name == "carry_move"):
+        assert not scene.done, "the demonstrator never carried cup1"
+        cmd = op.act(scene)
+        scene.step(SceneCommand(scene.hand.spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
+    return scene, op
+
+
+def _step(scene, op, n: int = 1) -> None:
+    for _ in range(n):
+        cmd = op.act(scene)
+        scene.step(SceneCommand(scene.hand.spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
+
+
+@pytest.mark.parametrize("move", ["spin", "slide"])
+def test_cup_stack_counts_a_slide_through_the_fingers_as_a_slip_and_a_spin_not(move):
+    """A round cup turning about its own axis in the hand is invisible and harmless; one sliding
+    down through the fingers is a grasp failure. The metric reads sim state, not the operator."""
+    scene, op = _carrying(seed=1)
+    cup = scene.objects["cup1"]
+    pos, quat = cup.pos(scene.data), cup.quat(scene.data)
+    axis = quat_to_mat(quat)[:, 2]
+    if move == "spin":
+        cup.set_pose(scene.data, pos, quat_mul(quat, quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), 1.2)))
+    else:
+        cup.set_pose(scene.data, pos - 0.025 * axis, quat)
+    mujoco.mj_forward(scene.model, scene.data)
+    assert (abs(scene.grip_shift("cup1")) > 0.02) == (move == "slide")
+    _step(scene, op)
+    assert scene.metrics()["n_grasp_failures"] == (1 if move == "slide" else 0)
 
 
 def test_cup_stack_operators_exist_and_run():
