@@ -717,6 +717,14 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
         "Trial seeds are the same for every condition of an experiment (paired); they are in results.json.",
         "",
     ]
+    segments = meta.get("wall_segments") or []
+    if segments:
+        stages: dict[str, float] = {}
+        for seg in segments:
+            for k, v in seg.get("stages", {}).items():
+                stages[k] = stages.get(k, 0.0) + float(v)
+        by_stage = ", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items()) or "not recorded"
+        md += [f"Wall time over {len(segments)} segment(s) (runs into this folder): {by_stage}.", ""]
     for note in meta.get("notes", []):
         md += [f"> note: {note}", ""]
     found_all: list[dict] = []

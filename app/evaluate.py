@@ -660,24 +660,74 @@ def _check_resume(out: Path, identity: dict) -> None:
         path.write_text(json.dumps(identity, indent=2))
 
 
-def _wall_total(out: Path, this_run: float) -> float:
-    """Wall time of every run into `out` so far (a resumed evaluation adds to it)."""
-    path = out / "wall_time.json"
-    before = json.loads(path.read_text())["total_s"] if path.exists() else 0.0
-    total = before + this_run
-    path.write_text(json.dumps({"total_s": total}))
-    return total
+class WallClock:
+    """Wall time of every run into `out`, kept in OUT/wall_time.json while the run goes on.
+
+    A resumed evaluation adds a segment; the file is rewritten after each stage and every
+    `every` s from a background thread, so a run that is killed or stopped with the session
+    keeps (to within `every` s) the time it spent. Layout:
+    {"total_s": sum over segments, "segments": [{"started_utc", "seconds", "stages": {stage: s}}]}.
+    """
+
+    def __init__(self, out: Path, every: float = 30.0):
+        import threading
+
+        self.path = out / "wall_time.json"
+        before = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.segments = list(before.get("segments", []))
+        if not self.segments and before.get("total_s"):  # a file from before segments were kept
+            self.segments.append({"started_utc": None, "seconds": float(before["total_s"]), "stages": {}})
+        self.mine = {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "seconds": 0.0}
+        self.mine["stages"] = {}
+        self.segments.append(self.mine)
+        self.t0 = self.stage_t0 = time.perf_counter()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.save()
+        self._thread = threading.Thread(target=self._tick, args=(every,), daemon=True, name="wall-clock")
+        self._thread.start()
+
+    def _tick(self, every: float) -> None:
+        while not self._stop.wait(every):
+            self.save()
+
+    @property
+    def this_run(self) -> float:
+        return time.perf_counter() - self.t0
+
+    @property
+    def total(self) -> float:
+        return sum(float(seg["seconds"]) for seg in self.segments)
+
+    def stage(self, name: str) -> None:
+        """Close stage `name` (the time since the previous stage ended) and save."""
+        now = time.perf_counter()
+        with self._lock:
+            self.mine["stages"][name] = self.mine["stages"].get(name, 0.0) + now - self.stage_t0
+            self.stage_t0 = now
+        self.save()
+
+    def save(self) -> None:
+        with self._lock:
+            self.mine["seconds"] = self.this_run
+            tmp = self.path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps({"total_s": self.total, "segments": self.segments}, indent=1))
+            tmp.replace(self.path)
+
+    def close(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        self.save()
+        return self.total
 
 
 def main(cfg: Config) -> int:
-    from app.eval_report import write_report
 
     experiments = cfg.only or EXPERIMENTS
     unknown = [e for e in experiments if e not in EXPERIMENTS]
     if unknown:
         raise EvalError(f"unknown experiment(s) {unknown}; available: {', '.join(EXPERIMENTS)}")
     cfg.out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
     log_path = cfg.out / "eval.log"
 
     def log(msg: str) -> None:
@@ -689,6 +739,16 @@ def main(cfg: Config) -> int:
     size = cfg.size or ("smoke" if cfg.smoke else "full")
     _check_resume(cfg.out, {"size": size, "seed": cfg.seed, "sizes": asdict(cfg.sizes)})
     log(f"eval size={size} experiments={','.join(experiments)} workers={cfg.workers}")
+    clock = WallClock(cfg.out)
+    try:
+        return _run(cfg, experiments, size, clock, log)
+    finally:
+        clock.close()
+
+
+def _run(cfg: Config, experiments: tuple[str, ...], size: str, clock: WallClock, log) -> int:
+    from app.eval_report import write_report
+
     units = expand_units(tuple(experiments))
     unavailable: dict[str, str] = {}
     for unit in units:
@@ -699,10 +759,13 @@ def main(cfg: Config) -> int:
     for unit, why in unavailable.items():
         log(f"{unit}: not available: {why}")
     calibration = run_calibration(cfg, log) if "calibration" in units else None
+    clock.stage("calibration")
     live = [u for u in units if u not in unavailable and u != "calibration"]
     plans = _models_for(tuple(live))
     data, data_problems, notes = build_datasets(cfg, {p.dataset for p in plans}, log)
+    clock.stage("datasets")
     models, model_problems = build_models(cfg, plans, data, log)
+    clock.stage("models")
     for unit in live:
         for plan in unit_models(unit):
             why = data_problems.get(plan.dataset) or model_problems.get(plan.name)
@@ -711,7 +774,8 @@ def main(cfg: Config) -> int:
     live = [u for u in live if u not in unavailable]
     jobs = plan_episodes(cfg, tuple(live), models)
     outcomes = run_episodes(cfg, jobs, log)
-    this_run = time.perf_counter() - t0
+    clock.stage("episodes")
+    this_run = clock.this_run
     meta = {
         "size": size,
         "sizes": asdict(cfg.sizes),
@@ -727,7 +791,8 @@ def main(cfg: Config) -> int:
         "models": {k: str(v) for k, v in models.items()},
         "workers": cfg.workers,
         "wall_s_this_run": this_run,
-        "wall_s_total": _wall_total(cfg.out, this_run),
+        "wall_s_total": clock.total,
+        "wall_segments": clock.segments,
         "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     write_report(cfg.out, outcomes, calibration, meta)

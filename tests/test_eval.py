@@ -244,8 +244,29 @@ def test_tiny_run_end_to_end_with_a_missing_scene(tmp_path, monkeypatch):
     assert E.main(cfg) == 0
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
     assert "episodes: 6 done earlier, 0 to run" in (out / "eval.log").read_text()
+    wall = json.loads((out / "wall_time.json").read_text())
+    assert len(wall["segments"]) == 2 and {"calibration", "datasets", "models", "episodes"} <= set(
+        wall["segments"][0]["stages"]
+    )
+    assert wall["total_s"] == pytest.approx(sum(seg["seconds"] for seg in wall["segments"]))
+    assert "Wall time over 2 segment(s)" in (out / "report.md").read_text()
     with pytest.raises(E.EvalError, match="size 'tiny', seed 0.*seed 1"):
         E.main(dataclasses.replace(cfg, seed=1))
+
+
+def test_wall_clock_keeps_the_time_of_a_run_that_is_cut_off(tmp_path):
+    """The file is rewritten while the run goes on, so a killed run leaves its time behind; a
+    folder written before segments were kept counts as one earlier segment."""
+    import time
+
+    (tmp_path / "wall_time.json").write_text(json.dumps({"total_s": 100.0}))
+    clock = E.WallClock(tmp_path, every=0.05)
+    time.sleep(0.3)  # no stage ends and close() is never called: only the background save runs
+    wall = json.loads((tmp_path / "wall_time.json").read_text())
+    assert len(wall["segments"]) == 2 and wall["segments"][0]["seconds"] == 100.0
+    assert wall["segments"][1]["seconds"] >= 0.1 and wall["total_s"] > 100.1
+    clock.stage("datasets")
+    assert clock.close() == pytest.approx(json.loads((tmp_path / "wall_time.json").read_text())["total_s"])
 
 
 def test_likely_reasons_come_from_the_numbers():
