@@ -25,6 +25,7 @@ world +y, toward the bottle. Units: m, kg, g (water), N, s, rad.
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from hands.models import PALM_BODY, WRIST_TARGET
@@ -32,6 +33,7 @@ from scenes.base import Operator, Scene
 from scenes.objects import get_object
 from scenes.operators import ForceClosure, Phase, PhaseOperator, Synergy, VisualClosure, leap_wrap_synergy
 from scenes.scene_utils import (
+    Deformation,
     HandObjectScene,
     PlacedObject,
     add_object,
@@ -69,6 +71,41 @@ def lateral_synergy(spec) -> Synergy:
 def abduction_indices(spec) -> np.ndarray:
     """Indices of the LEAP abduction (MCP side) joints of the three fingers."""
     return np.array([spec.joint_index(f"{f}_mcp_side") for f in FINGERS])
+
+
+class HandContactForce(Deformation):
+    """`Deformation` whose per-tick hand contact force is read in one vectorised pass.
+
+    Same number as `scene_utils.contact_normal_forces(...).max()`: with elliptic cones a
+    contact's normal force is its first constraint row (what `mj_contactForce` returns as
+    element 0); contacts left out of the constraint (efc_address < 0) carry none. The wrapped
+    hand touches the bottle at ~30 contacts per tick, where the per-contact Python loop was
+    ~6 % of an episode. Objects with a yield force, and pyramidal cones, take the exact
+    `Deformation.update` path.
+    """
+
+    def __init__(self, bound, hand_bodies, model: mujoco.MjModel):
+        super().__init__(bound, hand_bodies)
+        self._hand_geom = np.isin(model.geom_bodyid, self.hand_bodies)
+        self._obj_geom = np.isin(model.geom_bodyid, bound.bodies)
+        self._fast = self.spec.yield_force is None and model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
+        if not self._fast:
+            return super().update(model, data)
+        n = data.ncon
+        force = 0.0
+        if n:
+            geom = data.contact.geom[:n]
+            g1, g2 = geom[:, 0], geom[:, 1]
+            adr = data.contact.efc_address[:n]
+            hit = (
+                (self._hand_geom[g1] & self._obj_geom[g2]) | (self._hand_geom[g2] & self._obj_geom[g1])
+            ) & (adr >= 0)
+            if hit.any():
+                force = float(np.abs(data.efc_force[adr[hit]]).max())
+        self.peak_force = max(self.peak_force, force)
+        return force
 
 
 class BottleHoldScene(HandObjectScene, Scene):
@@ -126,6 +163,7 @@ class BottleHoldScene(HandObjectScene, Scene):
         self.wrist_start_pos = tuple(self.grasp_wrist(np.array([0.0, 0.0]))[0] + [0.0, -0.06, 0.0])
         self._build(physics_hz=physics_hz, noise=noise)
         self.bound = self.objects[BOTTLE]
+        self.deformation[BOTTLE] = HandContactForce(self.bound, self.hand_bodies, self.model)
         self.empty_core_kg = self.bound.base_mass
         self.reset(0)
 
@@ -142,6 +180,10 @@ class BottleHoldScene(HandObjectScene, Scene):
 
     # --- HandObjectScene hooks ------------------------------------------------------
     def _add_objects(self, mjspec) -> list[PlacedObject]:
+        # Sparse constraint Jacobians: the same solution as dense (MuJoCo picks dense below nv = 60),
+        # but the wrapped grasp's ~30 contacts each touch one finger chain and the bottle, and the
+        # sparse Newton solver uses that (about a third off the step here).
+        mjspec.option.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
         placed = add_object(
             mjspec, self.obj, BOTTLE, [0, 0, self.obj.half_height], physics_hz=self.physics_hz
         )
@@ -203,7 +245,8 @@ class BottleHoldScene(HandObjectScene, Scene):
             # moving the soft bottle within the grip plane is not slip
             along = float(abs(self.in_wrist_frame(BOTTLE)[1] - self.slip_ref[1]))
             self.slip = max(self.slip, along)
-            if self.fell_at is None and self.grasped and self.on_table(BOTTLE) and not self.in_hand(BOTTLE):
+            # (on_table loops over the contacts in Python: asked last)
+            if self.fell_at is None and self.grasped and not self.in_hand(BOTTLE) and self.on_table(BOTTLE):
                 self.fell_at = self.time
 
     def _finished(self) -> bool:

@@ -12,6 +12,7 @@ from scenes import make_operator, make_scene
 from scenes.base import SceneCommand
 from scenes.bottle_hold import BOTTLE, BottleHoldError, BottleHoldScene, abduction_indices
 from scenes.card_pick import CardPickConfig, CardPickError, CardPickScene
+from scenes.scene_utils import contact_normal_forces
 
 
 def run_episode(scene, kind: str, seed: int, until: float | None = None):
@@ -191,6 +192,25 @@ def test_bottle_outcome_comes_from_sim_state():
         scene.step(SceneCommand(c.q_cmd, c.wrist_pos, c.wrist_quat))
     m = scene.metrics()
     assert m["outcome"] == "fell" and not m["success"]
+
+
+def test_bottle_hand_force_matches_the_contact_scan():
+    """The bottle's vectorised hand-force read gives scene_utils' per-contact number, tick by tick,
+    through the approach, the wrap and the first of the pour."""
+    scene = BottleHoldScene(load_g=250.0)
+    scene.reset(2)
+    op = make_operator("demonstrator", scene)
+    op.reset(scene, 2)
+    d = scene.deformation[BOTTLE]
+    touching = 0
+    while scene.time < scene.pour_start + 1.0:
+        c = op.act(scene)
+        scene.step(SceneCommand(c.q_cmd, c.wrist_pos, c.wrist_quat))
+        f = contact_normal_forces(scene.model, scene.data, d.hand_bodies, d.bound.bodies)
+        assert scene.contact_force(BOTTLE) == (float(f.max()) if f.size else 0.0), scene.time
+        touching += f.size > 1
+    assert touching > 30  # the comparison covered the wrapped grasp, not just free motion
+    assert d.peak_force >= scene.contact_force(BOTTLE) > 0
 
 
 def test_bottle_goal_pose_and_config_errors(bottle):
