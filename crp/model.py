@@ -15,6 +15,7 @@ All tensors are in the normalized [-1, 1] space of `crp.data.Normalization`.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -26,57 +27,141 @@ from crp.errors import CheckpointError
 _DROP_BITS = 16  # resolution of `fast_dropout`'s drop probability: multiples of 2**-16
 
 
-def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
-    """Inverted dropout with a cheaper mask than `torch.nn.functional.dropout` (training only).
+def dropout_keep_mask(shape: tuple[int, ...], p: float, device: torch.device) -> tuple[torch.Tensor, float]:
+    """A float32 dropout keep-mask of `shape` (1 keep, 0 drop) and the scale 1 / (1 - p_q) of kept values.
 
-    Not bit-identical to torch's dropout: the mask compares 16-bit integers, four cut from each
-    full-range 64-bit draw of torch's global generator (CPU `bernoulli_` draws one per element and
-    cost ~15 % of a training step), so the drop probability is `p` rounded to a multiple of 2**-16
-    (0.1 -> 0.1000061), and the kept values are scaled by 1 / (1 - that probability), so the
+    The mask compares 16-bit integers, four cut from each full-range 64-bit draw of torch's global
+    generator (CPU `bernoulli_` draws one per element and cost ~15 % of a training step), so the drop
+    probability is p_q = `p` rounded to a multiple of 2**-16 (0.1 -> 0.1000061). The comparison
+    writes float32 directly: on CPU a bool result is ~4x slower to produce and to convert.
+    """
+    n = math.prod(shape)
+    thr = round(p * (1 << _DROP_BITS))
+    raw = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
+    bits = raw.view(torch.int16)[:n].view(shape)  # uniform over all of int16
+    keep = torch.ge(bits, thr - (1 << (_DROP_BITS - 1)), out=torch.empty(shape, device=device))
+    return keep, (1 << _DROP_BITS) / ((1 << _DROP_BITS) - thr)
+
+
+def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Inverted dropout with `dropout_keep_mask`'s cheaper mask (training only).
+
+    Not bit-identical to `torch.nn.functional.dropout`: the drop probability is `p` rounded to a
+    multiple of 2**-16 and the kept values are scaled by 1 / (1 - that probability), so the
     expectation is still `x`.
     """
     if p <= 0.0:
         return x
-    n = x.numel()
-    thr = round(p * (1 << _DROP_BITS))
-    raw = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_(-(2**63), None)
-    bits = raw.view(torch.int16)[:n].view(x.shape)  # uniform over all of int16
-    keep = bits >= thr - (1 << (_DROP_BITS - 1))
-    mask = keep.view(torch.uint8).to(x.dtype).mul_((1 << _DROP_BITS) / ((1 << _DROP_BITS) - thr))
-    return x * mask
+    keep, scale = dropout_keep_mask(tuple(x.shape), p, x.device)
+    return x * keep.to(x.dtype).mul_(scale)
+
+
+class _ReluDropout(torch.autograd.Function):
+    """relu(h) * keep (keep: 0 or 1; the 1 / (1 - p) scale is left to the caller), one op each way.
+
+    The backward needs no mask: relu(h) * keep > 0 exactly where h > 0 and the unit is kept.
+    """
+
+    @staticmethod
+    def forward(ctx, h: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        y = h.clamp_min(0.0).mul_(keep)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.threshold_backward(g, y, 0.0), None
+
+
+class _AddDropout(torch.autograd.Function):
+    """x + y * keep * scale: a residual branch's dropout and the residual add in one op."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, y: torch.Tensor, keep: torch.Tensor, scale: float) -> torch.Tensor:
+        ctx.save_for_backward(keep)
+        ctx.scale = scale
+        return torch.addcmul(x, y, keep, value=scale)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (keep,) = ctx.saved_tensors
+        return g, (g * keep).mul_(ctx.scale), None, None
+
+
+class _SoftmaxDropout(torch.autograd.Function):
+    """softmax(c * x, last dim) * mask (mask: 0 or 1 / (1 - p)), with the softmax backward written out.
+
+    torch's softmax kernel is ~2x slower (fwd + bwd) on rows of only K entries, and autograd through
+    a written-out softmax (max, sub, exp, sum, div) costs a dozen small ops in the backward.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, c: float, mask: torch.Tensor) -> torch.Tensor:
+        e = (x - x.amax(dim=-1, keepdim=True)).mul_(c).exp_()
+        y = e.div_(e.sum(dim=-1, keepdim=True))
+        out = y * mask
+        ctx.c = c
+        ctx.save_for_backward(y, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        y, out = ctx.saved_tensors
+        t = g * out  # = (g * mask) * y
+        return torch.addcmul(t, y, t.sum(dim=-1, keepdim=True), value=-1.0).mul_(ctx.c), None, None
 
 
 class FastDropoutEncoderLayer(nn.TransformerEncoderLayer):
-    """`nn.TransformerEncoderLayer` (same parameters and names) whose training forward uses
-    `fast_dropout` for its four dropouts (attention weights, feed-forward, both residual branches).
+    """`nn.TransformerEncoderLayer` (same parameters and names) with a cheaper training forward.
 
-    Only the training path changes: eval and tracing use torch's layer (and its fast path) as is.
-    Needs post-norm, ReLU, batch_first, no masks: the configuration `CRPModel` builds.
+    Training with dropout > 0 and no masks runs the same math as torch's post-norm ReLU layer with
+    `dropout_keep_mask` masks for its four dropouts (attention weights, feed-forward, both residual
+    branches), each fused with its neighbour: softmax + dropout, ReLU + dropout (the 1 / (1 - p)
+    scale folded into linear2's weight), dropout + residual add. Eval, tracing, masks and other
+    configurations use torch's layer (and its fast path) as is.
     """
 
-    def _sa_block(self, x, attn_mask, key_padding_mask, is_causal=False):
-        p = self.dropout1.p
-        if not self.training or p <= 0.0 or attn_mask is not None or key_padding_mask is not None:
-            return super()._sa_block(x, attn_mask, key_padding_mask, is_causal)
+    def _fast_train(self, src_mask, src_key_padding_mask) -> bool:
+        return (
+            self.training
+            and self.dropout1.p > 0.0
+            and src_mask is None
+            and src_key_padding_mask is None
+            and not self.norm_first
+            and self.activation is nn.functional.relu
+            and self.self_attn.batch_first
+            and self.self_attn._qkv_same_embed_dim
+        )
+
+    def forward(self, src, src_mask=None, src_key_padding_mask=None, is_causal=False):
+        if not self._fast_train(src_mask, src_key_padding_mask):
+            return super().forward(src, src_mask, src_key_padding_mask, is_causal)
+        x = self.norm1(self._sa_train(src))
+        return self.norm2(self._ff_train(x))
+
+    def _sa_train(self, x: torch.Tensor) -> torch.Tensor:
+        """x + dropout(self_attention(x))"""
         attn = self.self_attn
         B, T, d = x.shape
         h = attn.num_heads
         qkv = nn.functional.linear(x, attn.in_proj_weight, attn.in_proj_bias)
         q, k, v = qkv.view(B, T, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # (B, h, T, d/h) each
-        scores = (q @ k.transpose(-2, -1)) * (d // h) ** -0.5
-        # softmax written out: torch's kernel is ~2x slower (fwd + bwd) on rows of only K entries
-        w = (scores - scores.amax(dim=-1, keepdim=True)).exp()
-        w = w / w.sum(dim=-1, keepdim=True)
-        w = fast_dropout(w, attn.dropout)
-        y = (w @ v).transpose(1, 2).reshape(B, T, d)
-        return fast_dropout(attn.out_proj(y), p)
+        keep, scale = dropout_keep_mask((B, h, T, T), attn.dropout, x.device)
+        w = _SoftmaxDropout.apply(q @ k.transpose(-2, -1), (d // h) ** -0.5, keep.mul_(scale))
+        y = attn.out_proj((w @ v).transpose(1, 2).reshape(B, T, d))
+        keep, scale = dropout_keep_mask((B, T, d), self.dropout1.p, x.device)
+        return _AddDropout.apply(x, y, keep, scale)
 
-    def _ff_block(self, x):
-        p = self.dropout.p
-        if not self.training or p <= 0.0:
-            return super()._ff_block(x)
-        y = self.linear2(fast_dropout(self.activation(self.linear1(x)), p))
-        return fast_dropout(y, self.dropout2.p)
+    def _ff_train(self, x: torch.Tensor) -> torch.Tensor:
+        """x + dropout(linear2(dropout(relu(linear1(x)))))"""
+        hid = self.linear1(x)
+        keep, scale = dropout_keep_mask(tuple(hid.shape), self.dropout.p, x.device)
+        y = nn.functional.linear(
+            _ReluDropout.apply(hid, keep), self.linear2.weight * scale, self.linear2.bias
+        )
+        keep, scale = dropout_keep_mask(tuple(x.shape), self.dropout2.p, x.device)
+        return _AddDropout.apply(x, y, keep, scale)
 
 
 @dataclass(frozen=True)

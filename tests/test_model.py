@@ -15,6 +15,7 @@ from crp.model import (
     FastDropoutEncoderLayer,
     ModelConfig,
     count_parameters,
+    dropout_keep_mask,
     fast_dropout,
     kl_divergence,
 )
@@ -141,13 +142,97 @@ def test_fast_dropout_drops_p_and_keeps_the_expectation():
     assert odd.shape == (3, 7, 5) and 0 < (odd == 0).sum() < odd.numel()
 
 
+def test_dropout_keep_mask_is_zero_one_with_the_quantized_rate():
+    torch.manual_seed(0)
+    keep, scale = dropout_keep_mask((50, 40, 100), 0.1, torch.device("cpu"))
+    assert keep.shape == (50, 40, 100) and keep.dtype == torch.float32
+    assert set(keep.unique().tolist()) == {0.0, 1.0}
+    p_q = round(0.1 * 2**16) / 2**16
+    assert abs((1 - keep.mean().item()) - p_q) < 0.005
+    assert scale == pytest.approx(1 / (1 - p_q), rel=1e-12)
+    all_kept, one = dropout_keep_mask((7, 3), 0.0, torch.device("cpu"))
+    assert bool((all_kept == 1).all()) and one == 1.0
+
+
+def _masks_from(seed: int, record: list):
+    """A stand-in for `dropout_keep_mask` with seeded Bernoulli masks; records what it hands out."""
+    g = torch.Generator().manual_seed(seed)
+
+    def keep_mask(shape, p, device):
+        keep = (torch.rand(shape, generator=g) >= p).float()
+        record.append((keep.clone(), 1 / (1 - p)))
+        return keep, 1 / (1 - p)
+
+    return keep_mask
+
+
+def _reference_layer(layer, x, masks):
+    """torch's post-norm ReLU encoder layer in plain autograd ops, dropping with the recorded masks."""
+    attn = layer.self_attn
+    B, T, d = x.shape
+    h = attn.num_heads
+    (ma, sa), (m1, s1), (mf, sf), (m2, s2) = masks
+    q, k, v = nn_linear(x, attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
+    q, k, v = (t.reshape(B, T, h, d // h).transpose(1, 2) for t in (q, k, v))
+    w = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(d // h), dim=-1) * ma * sa
+    y = attn.out_proj((w @ v).transpose(1, 2).reshape(B, T, d))
+    x = layer.norm1(x + y * m1 * s1)
+    f = layer.linear2(torch.relu(layer.linear1(x)) * mf * sf)
+    return layer.norm2(x + f * m2 * s2)
+
+
+def nn_linear(x, w, b):
+    return x @ w.T + b
+
+
+def test_fast_dropout_layer_matches_plain_autograd_with_the_same_masks(monkeypatch):
+    torch.manual_seed(0)
+    layer = FastDropoutEncoderLayer(16, 4, dim_feedforward=32, dropout=0.3, batch_first=True).train()
+    assert layer._fast_train(None, None)  # the fused training path is the one under test
+    record: list = []
+    monkeypatch.setattr(crp.model, "dropout_keep_mask", _masks_from(1, record))
+    x = torch.randn(3, 10, 16)
+    xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+    a = layer(xa)
+    assert len(record) == 4 and all((m == 0).any() for m, _ in record)  # four dropouts, each dropping
+    b = _reference_layer(layer, xb, record)
+    assert torch.allclose(a, b, atol=1e-5)
+    w = torch.randn_like(a)
+    grads_a = torch.autograd.grad((a * w).sum(), [xa, *layer.parameters()])
+    grads_b = torch.autograd.grad((b * w).sum(), [xb, *layer.parameters()])
+    names = ["input"] + [n for n, _ in layer.named_parameters()]
+    for name, ga, gb in zip(names, grads_a, grads_b, strict=True):
+        assert torch.allclose(ga, gb, atol=1e-5), name
+
+
+def test_fused_dropout_functions_pass_gradcheck():
+    g = torch.Generator().manual_seed(0)
+
+    def dbl(t):
+        return t.double().requires_grad_()
+
+    h = dbl(torch.randn(4, 5, 6, generator=g))
+    keep = (torch.rand(4, 5, 6, generator=g) > 0.3).double()
+    assert torch.autograd.gradcheck(lambda t: crp.model._ReluDropout.apply(t, keep), (h,))
+    x, y = dbl(torch.randn(4, 6, generator=g)), dbl(torch.randn(4, 6, generator=g))
+    km = (torch.rand(4, 6, generator=g) > 0.3).double()
+    assert torch.autograd.gradcheck(lambda a, b: crp.model._AddDropout.apply(a, b, km, 1.25), (x, y))
+    s = dbl(torch.randn(2, 3, 5, 5, generator=g))
+    mask = (torch.rand(2, 3, 5, 5, generator=g) > 0.3).double() * 1.25
+    assert torch.autograd.gradcheck(lambda t: crp.model._SoftmaxDropout.apply(t, 0.7, mask), (s,))
+    out = crp.model._SoftmaxDropout.apply(s.detach(), 0.7, torch.ones_like(mask))
+    assert torch.allclose(out, torch.softmax(0.7 * s.detach(), dim=-1))
+
+
 def test_fast_dropout_layer_is_torchs_layer_apart_from_the_masks(monkeypatch):
     torch.manual_seed(0)
     ours = FastDropoutEncoderLayer(16, 4, dim_feedforward=32, dropout=0.1, batch_first=True)
     ref = torch.nn.TransformerEncoderLayer(16, 4, dim_feedforward=32, dropout=0.0, batch_first=True)
     ref.load_state_dict(ours.state_dict())  # same parameter names and shapes
     x = torch.randn(3, 10, 16)
-    monkeypatch.setattr(crp.model, "fast_dropout", lambda t, p: t)  # masks off: the math must agree
+    assert ours.train()._fast_train(None, None)
+    # masks off (keep everything, scale 1): the math must agree
+    monkeypatch.setattr(crp.model, "dropout_keep_mask", lambda shape, p, device: (torch.ones(shape), 1.0))
     xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
     a, b = ours.train()(xa), ref.train()(xb)
     assert torch.allclose(a, b, atol=1e-5)
