@@ -52,7 +52,12 @@ class Sizes:
     card_trials: int  # per policy (paper: 52)
     ablation_trials: int  # per setting (paper: 10)
     train_preset: str = "quick"
-    epochs: int | None = None  # None: the preset's
+    epochs: int | None = None  # None: the preset's (or fewer, to fit train_samples)
+    # a model's training budget in samples seen (epochs x training windows): the quick preset's
+    # 30 epochs are sized for ~100 episodes; on the 550-episode grasp set they would cost ~4x
+    # as much per model, so bigger sets train for fewer epochs (KL annealing scaled with them).
+    # None: the preset's epochs whatever the set's size.
+    train_samples: int | None = None
     model_scale: Literal["paper", "tiny"] = "paper"
     # press trials per finger; None: calibrate's default. calibrate holds out whole trials at random,
     # so very few (< ~6) can leave a finger without test trials.
@@ -60,7 +65,7 @@ class Sizes:
 
 
 SIZES: dict[str, Sizes] = {
-    "full": Sizes(50, 50, 100, 100, 150, 15, 15, 12, 52, 10),
+    "full": Sizes(50, 50, 100, 100, 150, 15, 15, 12, 52, 10, train_samples=800_000),
     # every experiment in minutes on two cores: small models, few demos, wide intervals
     "smoke": Sizes(1, 2, 6, 6, 6, 2, 2, 1, 4, 1, epochs=3, model_scale="tiny", calibration_trials=12),
     # the test suite's size: every code path, minimal compute
@@ -275,10 +280,40 @@ def build_datasets(cfg: Config, names: set[str], log) -> tuple[dict[str, Path], 
     return paths, problems, notes
 
 
+def dataset_frames(folder: Path) -> int:
+    """Frames of every episode in `folder` (its HDF5 files' /action lengths)."""
+    import h5py
+
+    total = 0
+    for path in sorted(Path(folder).glob("*.h5")):
+        with h5py.File(path, "r") as f:
+            total += int(f["action"].shape[0])
+    return total
+
+
+def budget_epochs(preset: str, frames: int, budget: int | None, eval_fraction: float = 0.2):
+    """(epochs, kl_anneal_epochs) for a set of `frames` under a budget of `budget` samples seen:
+    the preset's epochs, or fewer when they would exceed it (at least 1), with the KL annealing
+    shortened in the same ratio. (None, None) without a budget: the preset decides."""
+    from crp.train import PRESETS
+
+    if budget is None:
+        return None, None
+    p = PRESETS[preset]
+    per_epoch = max(1.0, frames * (1.0 - eval_fraction))
+    epochs = int(min(p.epochs, max(1, round(budget / per_epoch))))
+    if epochs == p.epochs:
+        return None, None
+    return epochs, max(1, round(p.kl_anneal_epochs * epochs / p.epochs))
+
+
 def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
     from crp.train import Config as TrainConfig
 
     s = cfg.sizes
+    epochs, anneal = s.epochs, None
+    if epochs is None:
+        epochs, anneal = budget_epochs(s.train_preset, dataset_frames(data), s.train_samples)
     extra = {}
     if s.model_scale == "tiny":
         extra = dict(
@@ -289,7 +324,8 @@ def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
         layout=plan.layout,
         out=out,
         preset=s.train_preset,
-        epochs=s.epochs,
+        epochs=epochs,
+        kl_anneal_epochs=anneal,
         kl_weight=plan.kl_weight,
         horizon=plan.horizon,
         motion_eps=0.01 if plan.layout.startswith("policy") else None,

@@ -269,6 +269,19 @@ def test_wall_clock_keeps_the_time_of_a_run_that_is_cut_off(tmp_path):
     assert clock.close() == pytest.approx(json.loads((tmp_path / "wall_time.json").read_text())["total_s"])
 
 
+def test_training_budget_shortens_epochs_and_kl_annealing_for_big_sets():
+    from crp.train import PRESETS
+
+    q = PRESETS["quick"]
+    assert E.budget_epochs("quick", 100, None) == (None, None)  # no budget: the preset's epochs
+    small = round(800_000 / (q.epochs * 0.8))  # frames at which the preset exactly fits the budget
+    assert E.budget_epochs("quick", small // 2, 800_000) == (None, None)
+    epochs, anneal = E.budget_epochs("quick", 4 * small, 800_000)
+    assert epochs == round(q.epochs / 4) and anneal == round(q.kl_anneal_epochs * epochs / q.epochs)
+    assert E.budget_epochs("quick", 10**9, 800_000) == (1, 1)
+    assert E.SIZES["full"].train_samples and E.SIZES["smoke"].train_samples is None
+
+
 def test_likely_reasons_come_from_the_numbers():
     outs = [cup(s, op, "Retargeting", 60.0, 0, 0) for s in range(3) for op in P.OPERATORS]
     outs += [cup(s, "novice", "CRP w/ current", 60.0, 3, 0) for s in range(3)]
