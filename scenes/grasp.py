@@ -441,7 +441,17 @@ class FreeSpaceScene(HandObjectScene, Scene):
 
 
 class FreeMotion(TaskOperator):
-    """Random joint-space waypoints (between limits, biased to the grasp range) and wrist drift."""
+    """Free-space motions of the hand and the wrist, leg after leg, as an operator drives them:
+
+    - random joint-space waypoints (between limits, biased to the grasp range), 0.6-1.6 s;
+    - grasp-slider legs: the whole hand between its open and closed poses (what the studio's grasp
+      slider does), at any speed from quick to very slow (0.6-6 s);
+    - holds: the command stays still for 0.4-1.5 s.
+    Slow legs and holds teach a model that sees only the intent velocity that a small steady
+    intent is still intent and no intent means staying put.
+    """
+
+    P_SLIDER, P_HOLD = 0.4, 0.15  # shares of the legs
 
     def setup(self, scene) -> None:
         self.spec = scene.hand.spec
@@ -451,12 +461,23 @@ class FreeMotion(TaskOperator):
     def _new_leg(self) -> None:
         spec, rng = self.spec, self.rng
         lo, hi = spec.lower_array, spec.upper_array
-        mid = 0.5 * (lo + hi)
         self.q_a = self.q_cmd.copy()
-        self.q_b = np.clip(mid + (hi - lo) * rng.uniform(-0.35, 0.35, spec.n_joints), lo, hi)
         self.w_a = self.wrist_pos.copy()
+        kind = rng.uniform()
+        if kind < self.P_HOLD:
+            self.q_b, self.w_b = self.q_a.copy(), self.w_a.copy()
+            self.leg_t, self.leg_T = 0.0, rng.uniform(0.4, 1.5)
+            return
         self.w_b = self.home + rng.uniform([-0.1, -0.1, -0.1], [0.1, 0.1, 0.05])
-        self.leg_t, self.leg_T = 0.0, rng.uniform(0.6, 1.6) / self.p["speed"]
+        if kind < self.P_HOLD + self.P_SLIDER:
+            open_q, closed_q = np.asarray(spec.open_pose), np.asarray(spec.closed_pose)
+            self.q_b = np.clip(open_q + rng.uniform(0.0, 1.0) * (closed_q - open_q), lo, hi)
+            duration = float(np.exp(rng.uniform(np.log(0.6), np.log(6.0))))  # log-uniform
+        else:
+            mid = 0.5 * (lo + hi)
+            self.q_b = np.clip(mid + (hi - lo) * rng.uniform(-0.35, 0.35, spec.n_joints), lo, hi)
+            duration = rng.uniform(0.6, 1.6)
+        self.leg_t, self.leg_T = 0.0, duration / self.p["speed"]
 
     def script(self, scene, view):
         self.leg_t += self.dt
