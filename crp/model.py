@@ -56,70 +56,94 @@ def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
     return x * keep.to(x.dtype).mul_(scale)
 
 
-class _ReluDropout(torch.autograd.Function):
-    """relu(h) * keep (keep: 0 or 1; the 1 / (1 - p) scale is left to the caller), one op each way.
+class _AttentionBlock(torch.autograd.Function):
+    """x + dropout1(self_attention(x)) on rows x (B * T, d), forward and backward written out.
 
-    The backward needs no mask: relu(h) * keep > 0 exactly where h > 0 and the unit is kept.
+    Self-attention as `nn.MultiheadAttention` computes it (packed in-projection, h heads, softmax of
+    scaled scores, dropout on the weights, out-projection); `w_mask` (B * h, T, T) is the weights'
+    dropout mask already scaled (0 or 1 / (1 - p)), `keep` (B * T, d) the residual branch's (0 or 1)
+    with its `scale`. One autograd node instead of ~40, one layout copy each way for q, k, v, and
+    the softmax backward in three ops (torch's softmax kernel is ~2x slower on rows of K entries).
     """
 
     @staticmethod
-    def forward(ctx, h: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
-        y = h.clamp_min(0.0).mul_(keep)
-        ctx.save_for_backward(y)
-        return y
+    def forward(ctx, x, w_in, b_in, w_out, b_out, w_mask, keep, scale, B: int, T: int, h: int):
+        d = x.shape[1]
+        dh = d // h
+        c = dh**-0.5
+        qkv = torch.addmm(b_in, x, w_in.t())  # (B * T, 3d), columns (q | k | v) x heads x dh
+        p = qkv.view(B, T, 3, h, dh).permute(2, 0, 3, 1, 4).contiguous().view(3, B * h, T, dh)
+        q, k, v = p.unbind(0)
+        e = torch.bmm(q, k.transpose(1, 2))
+        e = (e - e.amax(dim=-1, keepdim=True)).mul_(c).exp_()
+        soft = e.div_(e.sum(dim=-1, keepdim=True))  # softmax(c * q k^T)
+        w = soft * w_mask
+        o = torch.bmm(w, v).view(B, h, T, dh).transpose(1, 2).reshape(B * T, d)
+        a = torch.addmm(b_out, o, w_out.t())
+        ctx.save_for_backward(x, w_in, w_out, p, soft, w, o, keep)
+        ctx.dims = (B, T, h, c, scale)
+        return torch.addcmul(x, a, keep, value=scale)
 
     @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        (y,) = ctx.saved_tensors
-        return torch.ops.aten.threshold_backward(g, y, 0.0), None
+    def backward(ctx, g):
+        x, w_in, w_out, p, soft, w, o, keep = ctx.saved_tensors
+        B, T, h, c, scale = ctx.dims
+        d = x.shape[1]
+        dh = d // h
+        q, k, v = p.unbind(0)
+        ga = torch.mul(g, keep).mul_(scale)  # d loss / d out-projection output
+        g_w_out, g_b_out = ga.t().mm(o), ga.sum(dim=0)
+        go = ga.mm(w_out).view(B, T, h, dh).transpose(1, 2).reshape(B * h, T, dh)
+        gp = torch.empty_like(p)  # (3, B * h, T, dh): d loss / d q, k, v
+        torch.bmm(w.transpose(1, 2), go, out=gp[2])
+        t = torch.bmm(go, v.transpose(1, 2)).mul_(w)  # (d loss / d w) * w = (.. / d soft) * soft
+        gs = torch.addcmul(t, soft, t.sum(dim=-1, keepdim=True), value=-1.0).mul_(c)  # d / d (q k^T)
+        torch.bmm(gs, k, out=gp[0])
+        torch.bmm(gs.transpose(1, 2), q, out=gp[1])
+        gqkv = gp.view(3, B, h, T, dh).permute(1, 3, 0, 2, 4).reshape(B * T, 3 * d)
+        g_w_in, g_b_in = gqkv.t().mm(x), gqkv.sum(dim=0)
+        gx = torch.addmm(g, gqkv, w_in)
+        return gx, g_w_in, g_b_in, g_w_out, g_b_out, None, None, None, None, None, None
 
 
-class _AddDropout(torch.autograd.Function):
-    """x + y * keep * scale: a residual branch's dropout and the residual add in one op."""
+class _FeedForwardBlock(torch.autograd.Function):
+    """x + dropout2(linear2(dropout(relu(linear1(x))))) on rows x (N, d), forward and backward written out.
 
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, y: torch.Tensor, keep: torch.Tensor, scale: float) -> torch.Tensor:
-        ctx.save_for_backward(keep)
-        ctx.scale = scale
-        return torch.addcmul(x, y, keep, value=scale)
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        (keep,) = ctx.saved_tensors
-        return g, (g * keep).mul_(ctx.scale), None, None
-
-
-class _SoftmaxDropout(torch.autograd.Function):
-    """softmax(c * x, last dim) * mask (mask: 0 or 1 / (1 - p)), with the softmax backward written out.
-
-    torch's softmax kernel is ~2x slower (fwd + bwd) on rows of only K entries, and autograd through
-    a written-out softmax (max, sub, exp, sum, div) costs a dozen small ops in the backward.
+    `keep` (N, ff) and `keep2` (N, d) are 0/1 masks with their 1 / (1 - p) scales; the hidden
+    dropout's scale rides on linear2's product (addmm alpha), the ReLU and its mask are applied in
+    place, and the backward needs no mask for them: relu(h) * keep > 0 exactly where both pass.
     """
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, c: float, mask: torch.Tensor) -> torch.Tensor:
-        e = (x - x.amax(dim=-1, keepdim=True)).mul_(c).exp_()
-        y = e.div_(e.sum(dim=-1, keepdim=True))
-        out = y * mask
-        ctx.c = c
-        ctx.save_for_backward(y, out)
-        return out
+    def forward(ctx, x, w1, b1, w2, b2, keep, scale, keep2, scale2):
+        y = torch.addmm(b1, x, w1.t()).clamp_min_(0.0).mul_(keep)
+        z = torch.addmm(b2, y, w2.t(), alpha=scale)
+        ctx.save_for_backward(x, w1, w2, y, keep2)
+        ctx.scales = (scale, scale2)
+        return torch.addcmul(x, z, keep2, value=scale2)
 
     @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        y, out = ctx.saved_tensors
-        t = g * out  # = (g * mask) * y
-        return torch.addcmul(t, y, t.sum(dim=-1, keepdim=True), value=-1.0).mul_(ctx.c), None, None
+    def backward(ctx, g):
+        x, w1, w2, y, keep2 = ctx.saved_tensors
+        scale, scale2 = ctx.scales
+        gz = torch.mul(g, keep2).mul_(scale2)  # d loss / d linear2 output
+        g_b2 = gz.sum(dim=0)
+        gz.mul_(scale)  # the hidden dropout's scale, for both of linear2's other gradients
+        g_w2 = gz.t().mm(y)
+        gh = torch.ops.aten.threshold_backward(gz.mm(w2), y, 0.0)
+        g_w1, g_b1 = gh.t().mm(x), gh.sum(dim=0)
+        gx = torch.addmm(g, gh, w1)
+        return gx, g_w1, g_b1, g_w2, g_b2, None, None, None, None
 
 
 class FastDropoutEncoderLayer(nn.TransformerEncoderLayer):
     """`nn.TransformerEncoderLayer` (same parameters and names) with a cheaper training forward.
 
-    Training with dropout > 0 and no masks runs the same math as torch's post-norm ReLU layer with
-    `dropout_keep_mask` masks for its four dropouts (attention weights, feed-forward, both residual
-    branches), each fused with its neighbour: softmax + dropout, ReLU + dropout (the 1 / (1 - p)
-    scale folded into linear2's weight), dropout + residual add. Eval, tracing, masks and other
-    configurations use torch's layer (and its fast path) as is.
+    Training with dropout > 0 and no masks runs the same math as torch's post-norm ReLU layer,
+    with `dropout_keep_mask` masks for its four dropouts (attention weights, feed-forward, both
+    residual branches), as two hand-fused blocks (`_AttentionBlock`, `_FeedForwardBlock`) around
+    the two LayerNorms. Eval, tracing, masks and other configurations use torch's layer (and its
+    fast path) as is.
     """
 
     def _fast_train(self, src_mask, src_key_padding_mask) -> bool:
@@ -132,36 +156,47 @@ class FastDropoutEncoderLayer(nn.TransformerEncoderLayer):
             and self.activation is nn.functional.relu
             and self.self_attn.batch_first
             and self.self_attn._qkv_same_embed_dim
+            and self.self_attn.in_proj_bias is not None
+            and self.linear1.bias is not None
         )
 
     def forward(self, src, src_mask=None, src_key_padding_mask=None, is_causal=False):
         if not self._fast_train(src_mask, src_key_padding_mask):
             return super().forward(src, src_mask, src_key_padding_mask, is_causal)
-        x = self.norm1(self._sa_train(src))
-        return self.norm2(self._ff_train(x))
-
-    def _sa_train(self, x: torch.Tensor) -> torch.Tensor:
-        """x + dropout(self_attention(x))"""
         attn = self.self_attn
-        B, T, d = x.shape
-        h = attn.num_heads
-        qkv = nn.functional.linear(x, attn.in_proj_weight, attn.in_proj_bias)
-        q, k, v = qkv.view(B, T, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)  # (B, h, T, d/h) each
-        keep, scale = dropout_keep_mask((B, h, T, T), attn.dropout, x.device)
-        w = _SoftmaxDropout.apply(q @ k.transpose(-2, -1), (d // h) ** -0.5, keep.mul_(scale))
-        y = attn.out_proj((w @ v).transpose(1, 2).reshape(B, T, d))
-        keep, scale = dropout_keep_mask((B, T, d), self.dropout1.p, x.device)
-        return _AddDropout.apply(x, y, keep, scale)
-
-    def _ff_train(self, x: torch.Tensor) -> torch.Tensor:
-        """x + dropout(linear2(dropout(relu(linear1(x)))))"""
-        hid = self.linear1(x)
-        keep, scale = dropout_keep_mask(tuple(hid.shape), self.dropout.p, x.device)
-        y = nn.functional.linear(
-            _ReluDropout.apply(hid, keep), self.linear2.weight * scale, self.linear2.bias
+        B, T, d = src.shape
+        h, dev = attn.num_heads, src.device
+        # masks drawn in the order torch's layer applies them
+        w_keep, w_scale = dropout_keep_mask((B * h, T, T), attn.dropout, dev)
+        keep1, scale1 = dropout_keep_mask((B * T, d), self.dropout1.p, dev)
+        x = _AttentionBlock.apply(
+            src.reshape(B * T, d),
+            attn.in_proj_weight,
+            attn.in_proj_bias,
+            attn.out_proj.weight,
+            attn.out_proj.bias,
+            w_keep.mul_(w_scale),
+            keep1,
+            scale1,
+            B,
+            T,
+            h,
         )
-        keep, scale = dropout_keep_mask(tuple(x.shape), self.dropout2.p, x.device)
-        return _AddDropout.apply(x, y, keep, scale)
+        x = self.norm1(x)
+        keep, scale = dropout_keep_mask((B * T, self.linear1.out_features), self.dropout.p, dev)
+        keep2, scale2 = dropout_keep_mask((B * T, d), self.dropout2.p, dev)
+        x = _FeedForwardBlock.apply(
+            x,
+            self.linear1.weight,
+            self.linear1.bias,
+            self.linear2.weight,
+            self.linear2.bias,
+            keep,
+            scale,
+            keep2,
+            scale2,
+        )
+        return self.norm2(x).view(B, T, d)
 
 
 @dataclass(frozen=True)

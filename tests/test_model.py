@@ -172,6 +172,7 @@ def _reference_layer(layer, x, masks):
     B, T, d = x.shape
     h = attn.num_heads
     (ma, sa), (m1, s1), (mf, sf), (m2, s2) = masks
+    ma, m1, mf, m2 = ma.view(B, h, T, T), m1.view(B, T, d), mf.view(B, T, -1), m2.view(B, T, d)
     q, k, v = nn_linear(x, attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
     q, k, v = (t.reshape(B, T, h, d // h).transpose(1, 2) for t in (q, k, v))
     w = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(d // h), dim=-1) * ma * sa
@@ -205,23 +206,31 @@ def test_fast_dropout_layer_matches_plain_autograd_with_the_same_masks(monkeypat
         assert torch.allclose(ga, gb, atol=1e-5), name
 
 
-def test_fused_dropout_functions_pass_gradcheck():
+def test_fused_blocks_pass_gradcheck():
     g = torch.Generator().manual_seed(0)
 
-    def dbl(t):
-        return t.double().requires_grad_()
+    def rand(*shape):
+        return torch.randn(*shape, generator=g, dtype=torch.float64).requires_grad_()
 
-    h = dbl(torch.randn(4, 5, 6, generator=g))
-    keep = (torch.rand(4, 5, 6, generator=g) > 0.3).double()
-    assert torch.autograd.gradcheck(lambda t: crp.model._ReluDropout.apply(t, keep), (h,))
-    x, y = dbl(torch.randn(4, 6, generator=g)), dbl(torch.randn(4, 6, generator=g))
-    km = (torch.rand(4, 6, generator=g) > 0.3).double()
-    assert torch.autograd.gradcheck(lambda a, b: crp.model._AddDropout.apply(a, b, km, 1.25), (x, y))
-    s = dbl(torch.randn(2, 3, 5, 5, generator=g))
-    mask = (torch.rand(2, 3, 5, 5, generator=g) > 0.3).double() * 1.25
-    assert torch.autograd.gradcheck(lambda t: crp.model._SoftmaxDropout.apply(t, 0.7, mask), (s,))
-    out = crp.model._SoftmaxDropout.apply(s.detach(), 0.7, torch.ones_like(mask))
-    assert torch.allclose(out, torch.softmax(0.7 * s.detach(), dim=-1))
+    def mask(*shape):
+        return (torch.rand(*shape, generator=g) > 0.3).double()
+
+    B, T, d, h, ff = 2, 5, 8, 2, 12
+    x = rand(B * T, d)
+    attn = (rand(3 * d, d), rand(3 * d), rand(d, d), rand(d))
+    w_mask, keep1 = mask(B * h, T, T) * 1.25, mask(B * T, d)
+
+    def attention(x, *params):
+        return crp.model._AttentionBlock.apply(x, *params, w_mask, keep1, 1.25, B, T, h)
+
+    assert torch.autograd.gradcheck(attention, (x, *attn))
+    ffn = (rand(ff, d), rand(ff), rand(d, ff), rand(d))
+    keep, keep2 = mask(B * T, ff), mask(B * T, d)
+
+    def feed_forward(x, *params):
+        return crp.model._FeedForwardBlock.apply(x, *params, keep, 1.5, keep2, 1.25)
+
+    assert torch.autograd.gradcheck(feed_forward, (x, *ffn))
 
 
 def test_fast_dropout_layer_is_torchs_layer_apart_from_the_masks(monkeypatch):
