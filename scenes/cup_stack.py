@@ -6,11 +6,11 @@ scene's pedestals, let the LEAP thumb, which hangs ~12.5 cm under the wrist, cle
 table). The operator moves the 6-DoF wrist and the hand: pick a cup, lift it above the
 stack, lower it onto the top cup, open, retreat, next cup.
 
-Simplification: the paper stacks four cups; this scene stacks three by default
-(`n_cups`, 2..4). A tower of solid foam-cup cylinders grows top-heavy and the scripted
-demonstrator completes a four-cup tower in only ~70 % of episodes (three: all of 10 seeds),
-which would make the demonstrator's demos, not the assistance mode, the limiting factor.
-Pass `n_cups=4` for the paper's count. `n_cups` is in the metrics.
+Four cups by default, as in the paper (`n_cups`, 2..4). A tower of solid foam-cup cylinders
+is top-heavy and springy, so the demonstrator sets each cup down over the middle of the seen
+top cup and the base (aiming at the top alone let each release's small drag add up into a
+lean) and opens its hand slowly (3 s); over 40 seeds it completes four cups in 37 (three cups:
+20 of 20). `n_cups` is in the metrics.
 
 Everything in `metrics()` comes from simulation state:
   n_stacked:        cups in the tower on the coaster (the base counts), each resting
@@ -53,7 +53,7 @@ from scenes.scene_utils import (
     yaw_quat,
 )
 
-N_CUPS = 3  # default tower height (see the module docstring)
+N_CUPS = 4  # default tower height, the paper's
 CUP = "foam_cup"
 ROW_Y = (0.0, 0.13, 0.26, -0.13)  # m, world y of the cups' start positions (base first)
 POST_RADIUS = 0.015  # m, the other cups' posts
@@ -306,7 +306,11 @@ class StackOperator(PhaseOperator):
         pos = np.asarray(view[f"{name}_pos"])
         _, top = visible_tower(scene, view)  # this cup goes on top of what stands there
         yaw = float(self.rng.uniform(-0.15, 0.15))
-        target = np.array([top[0], top[1], top[2] + 2 * cup.half_height])
+        # over the middle of the seen top cup and the base: each release drags the tower a few mm,
+        # and aiming at the top alone lets the lean grow cup by cup
+        base = np.asarray(view[f"{scene.names[0]}_pos"])
+        xy = 0.5 * (top[:2] + base[:2])
+        target = np.array([xy[0], xy[1], top[2] + 2 * cup.half_height])
         over = target + [0, 0, self.CLEAR + 0.005]
         lift = float(over[2] - pos[2])
         phases = pick_phases(name, cup, pos, yaw, lift, CUP_SHIFT)
@@ -317,7 +321,7 @@ class StackOperator(PhaseOperator):
         return phases + [
             Phase("carry_move", 1.8, w_over, quat, hand="hold", obj=name),
             Phase("carry_lower", 1.2, w_place, quat, hand="hold", obj=name),
-            Phase("release", 1.6, None, None, hand="open", obj=name),
+            Phase("release", 3.0, None, None, hand="open", obj=name),  # slowly: the tower is springy
             Phase("retreat", 0.6, None, None, hand="pre"),
             Phase("retreat_up", 1.0, None, quat, hand="pre"),
         ]

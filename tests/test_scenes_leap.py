@@ -257,7 +257,7 @@ def test_cup_stack_operators_exist_and_run():
 
 
 def test_cup_stack_demonstrator_completes_the_tower():
-    """>= 90 % of 10 seeded episodes (the default three-cup tower), deforming no cup."""
+    """>= 90 % of 10 seeded episodes (the default four-cup tower), deforming at most one cup."""
     scene = make_scene("cup_stack", 0)
     op = make_operator("demonstrator", scene)
     results = [run_episode(scene, op, seed=s)["metrics"] for s in range(10)]
