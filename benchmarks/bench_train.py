@@ -5,7 +5,9 @@ train_samples_per_s: samples per second of `crp.train.train` (the real loop: DDP
     model, the quick preset's batch (64), best epoch of three (the first pays warm-up).
 train_flops_per_sample: FLOPs of one training sample, forward + backward, counted by
     torch.utils.flop_counter.FlopCounterMode around one real forward + backward of a batch
-    (matmuls, convolutions, attention; elementwise ops and the optimizer are not counted).
+    (matmuls, convolutions, attention; elementwise ops and the optimizer are not counted). The
+    hand-written training blocks of crp.model.FastDropoutEncoderLayer run the same products as
+    torch's layer, so they leave this count unchanged.
 matmul_gflops: this machine's fp32 matmul speed measured in the same run with the same thread
     count (best of several 1024 x 1024 x 1024 products).
 train_flops_ratio = train_samples_per_s * train_flops_per_sample / matmul FLOP/s (goal >= 0.4).

@@ -24,7 +24,7 @@ from torch import nn
 
 from crp.errors import CheckpointError
 
-_DROP_BITS = 16  # resolution of `fast_dropout`'s drop probability: multiples of 2**-16
+_DROP_BITS = 16  # resolution of `dropout_keep_mask`'s drop probability: multiples of 2**-16
 
 
 def dropout_keep_mask(shape: tuple[int, ...], p: float, device: torch.device) -> tuple[torch.Tensor, float]:
@@ -33,7 +33,7 @@ def dropout_keep_mask(shape: tuple[int, ...], p: float, device: torch.device) ->
     The mask compares 16-bit integers, four cut from each full-range 64-bit draw of torch's global
     generator (CPU `bernoulli_` draws one per element and cost ~15 % of a training step), so the drop
     probability is p_q = `p` rounded to a multiple of 2**-16 (0.1 -> 0.1000061). The comparison
-    writes float32 directly: on CPU a bool result is ~4x slower to produce and to convert.
+    writes float32 directly: on CPU a bool result and its conversion take ~2x as long.
     """
     n = math.prod(shape)
     thr = round(p * (1 << _DROP_BITS))
@@ -62,7 +62,7 @@ class _AttentionBlock(torch.autograd.Function):
     Self-attention as `nn.MultiheadAttention` computes it (packed in-projection, h heads, softmax of
     scaled scores, dropout on the weights, out-projection); `w_mask` (B * h, T, T) is the weights'
     dropout mask already scaled (0 or 1 / (1 - p)), `keep` (B * T, d) the residual branch's (0 or 1)
-    with its `scale`. One autograd node instead of ~40, one layout copy each way for q, k, v, and
+    with its `scale`. One autograd node instead of dozens, one layout copy each way for q, k, v, and
     the softmax backward in three ops (torch's softmax kernel is ~2x slower on rows of K entries).
     """
 
@@ -146,9 +146,10 @@ class FastDropoutEncoderLayer(nn.TransformerEncoderLayer):
     fast path) as is.
     """
 
-    def _fast_train(self, src_mask, src_key_padding_mask) -> bool:
+    def _fast_train(self, src_mask, src_key_padding_mask, is_causal=False) -> bool:
         return (
             self.training
+            and not is_causal
             and self.dropout1.p > 0.0
             and src_mask is None
             and src_key_padding_mask is None
@@ -161,7 +162,7 @@ class FastDropoutEncoderLayer(nn.TransformerEncoderLayer):
         )
 
     def forward(self, src, src_mask=None, src_key_padding_mask=None, is_causal=False):
-        if not self._fast_train(src_mask, src_key_padding_mask):
+        if not self._fast_train(src_mask, src_key_padding_mask, is_causal):
             return super().forward(src, src_mask, src_key_padding_mask, is_causal)
         attn = self.self_attn
         B, T, d = src.shape
