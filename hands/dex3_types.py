@@ -185,4 +185,21 @@ def open_domain(domain_id: int, config: str | None) -> None:
             )
         return
     domain = Domain(domain_id, config) if config is not None else None
+    if not _DOMAINS:
+        import atexit
+
+        atexit.register(close_domains)
     _DOMAINS[domain_id] = (config, domain)
+
+
+def close_domains() -> None:
+    """Delete the Domains this process configured (at exit, registered by `open_domain`).
+
+    A Domain is a cyclonedds entity kept in a module global; left to interpreter finalisation
+    its delete ran after other native libraries had shut down (Rerun's threads, torch's pools)
+    and hung or segfaulted the process after everything had passed. atexit runs while the
+    interpreter is still whole."""
+    while _DOMAINS:
+        _, (_, domain) = _DOMAINS.popitem()
+        if domain is not None:
+            domain.__del__()
