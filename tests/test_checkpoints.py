@@ -54,3 +54,31 @@ def test_shipped_checkpoint_fits_its_hand_and_layout(name):
 
 def test_every_checkpoint_in_the_folder_is_listed_here():
     assert sorted(p.name for p in FOLDER.glob("*.pt")) == sorted(SHIPPED)
+
+
+@pytest.mark.parametrize("name", ["leap_grasp_teleop.pt", "leap_grasp_teleop_no_current.pt"])
+def test_shipped_leap_model_follows_the_grasp_slider_in_free_space(name):
+    """The studio's control loop on a simulated LEAP with the shipped model as its assistance mode:
+    a grasp-slider drag to 0.7 over 3 s, then let go; the hand ends near where the slider is.
+    (Over 8 s the with-current model does not follow: README, "Shipped checkpoints".)"""
+    from app.assist import load_crp_assist
+    from app.loop import ControlLoop, LoopConfig
+    from hands.sim import SimHand
+
+    spec = get_hand("leap")
+    hand = SimHand(spec)
+    hand.reset(seed=0)
+    loop = ControlLoop(hand, LoopConfig(hz=30))
+    mode = CRP_NO_CURRENT if "no_current" in name else CRP_CURRENT
+    loop.set_assist(mode, load_crp_assist(FOLDER / name, mode, spec))
+    loop.set_mode(mode)
+    lo, hi = np.asarray(spec.open_pose), np.asarray(spec.closed_pose)
+
+    def closure(q):
+        return float((q - lo) @ (hi - lo) / ((hi - lo) @ (hi - lo)))
+
+    for k in range(180):  # 3 s ramp, 3 s hold at 30 Hz
+        loop.set_command(lo + 0.7 * min(1.0, (k + 1) / 90) * (hi - lo))
+        rec = loop.step_once()
+        assert rec.held == "", rec.events
+    assert abs(closure(rec.state.q) - 0.7) < 0.15, closure(rec.state.q)
