@@ -13,6 +13,7 @@ Figures:
   cup_stack_n_cups:                  the tower height the cup_stack figures are for
   <kind>_{deformed,grasp_failure,success}_cup_stack, <kind>_cups_deformed_cup_stack (per cup),
   <kind>_mean_stacked_cup_stack:     novice / skilled over SEEDS // 2 episodes (plain retargeting)
+  <kind>_diverged_<task>:            episodes left out: their simulation went unstable (the scene raised)
 """
 
 from __future__ import annotations
@@ -51,9 +52,21 @@ def _realtime(scene) -> float:
     return sim / wall
 
 
+DIVERGED: dict[str, int] = {}  # "<task>/<operator>" -> episodes whose simulation went unstable
+
+
 def _success(scene, kind: str, seeds: int = SEEDS) -> list[dict]:
+    """Metrics of every seed's episode; one whose simulation goes unstable (the scene raises) is
+    left out and counted in DIVERGED."""
     op = make_operator(kind, scene)
-    return [run_episode(scene, op, seed=s)["metrics"] for s in range(seeds)]
+    out = []
+    for s in range(seeds):
+        try:
+            out.append(run_episode(scene, op, seed=s)["metrics"])
+        except FloatingPointError:
+            key = f"{scene.name}/{kind}"
+            DIVERGED[key] = DIVERGED.get(key, 0) + 1
+    return out
 
 
 def run() -> dict:
@@ -93,6 +106,9 @@ def run() -> dict:
                     cups = sum(x["n_cups"] for x in v)
                     out[f"{kind}_cups_deformed_cup_stack"] = sum(x["n_deformed"] for x in v) / cups
                     out[f"{kind}_mean_stacked_cup_stack"] = float(np.mean([x["n_stacked"] for x in v]))
+    for key, n in DIVERGED.items():
+        task, kind = key.split("/")
+        out[f"{kind}_diverged_{task}"] = n
     return out
 
 

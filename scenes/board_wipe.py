@@ -36,7 +36,7 @@ from hands.models import PALM_BODY, WRIST_BODY, WRIST_TARGET, balance_wrist, bui
 from hands.sim import SimHand
 from hands.spec import HandSpec, get_hand
 from scenes.base import Operator, OperatorCommand, Scene, SceneCommand
-from scenes.scene_utils import add_lights, quat_to_mat
+from scenes.scene_utils import add_lights, check_stable, quat_to_mat
 
 BOARD_BODY = "board"
 BOARD_GEOM = "board_surface"
@@ -321,6 +321,7 @@ class BoardWipeScene(Scene):
         self.hand.command(cmd.q_ref)
         self.hand.set_wrist_target(cmd.wrist_pos, cmd.wrist_quat)
         self.hand.step(1)
+        check_stable(self.hand.model, self.hand.data, self.name, self.hand.time)
         self._ticks += 1
         force = self.eraser_force()
         self._last_force = force

@@ -38,7 +38,7 @@ from hands.sim import SimHand
 from hands.spec import HandSpec, get_hand
 from scenes.base import Operator, OperatorCommand, Scene, SceneCommand
 from scenes.operators import min_jerk
-from scenes.scene_utils import add_lights, add_table, pose9, quat_to_mat, yaw_quat
+from scenes.scene_utils import add_lights, add_table, check_stable, pose9, quat_to_mat, yaw_quat
 
 PRESS_GEOM = "index_link1_geom"  # the index fingertip: meets the cards through soft pairs
 CARD_BITS = 2  # cards collide with each other (bit 2) and with the hand and table (bit 1)
@@ -254,8 +254,7 @@ class CardPickScene(Scene):
         self.hand.command(cmd.q_ref)
         self.hand.set_wrist_target(cmd.wrist_pos, cmd.wrist_quat)
         self.hand.step(1)
-        if not (np.all(np.isfinite(self.hand.data.qpos)) and np.all(np.isfinite(self.hand.data.qvel))):
-            raise FloatingPointError(f"scene card_pick: simulation diverged at t = {self.hand.time:.3f} s")
+        check_stable(self.hand.model, self.hand.data, self.name, self.hand.time)
         self._peak_press = max(self._peak_press, self.press_force())
 
     def press_force(self) -> float:

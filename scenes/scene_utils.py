@@ -393,6 +393,23 @@ class Deformation:
 
 
 # --- a scene base for "a hand on a wrist over a table with objects" --------------
+def check_stable(model: mujoco.MjModel, data: mujoco.MjData, scene: str, t: float) -> None:
+    """Raise FloatingPointError if the simulation of `scene` diverged (non-finite state) or went
+    unstable: MuJoCo meets a non-finite or huge acceleration by resetting the whole state to the
+    model's defaults and carrying on (a warning on stdout), so every object would jump back to
+    where the model puts it and nothing measured after it would mean anything."""
+    if not (np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))):
+        raise FloatingPointError(f"scene {scene}: simulation diverged at t = {t:.3f} s")
+    bad = data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+    if bad.number > 0:
+        dof = int(bad.lastinfo)
+        body = model.body(int(model.dof_bodyid[dof])).name if 0 <= dof < model.nv else "?"
+        raise FloatingPointError(
+            f"scene {scene}: simulation unstable at t = {t:.3f} s (huge acceleration at DOF {dof}, "
+            f"body {body!r}; MuJoCo reset the state)"
+        )
+
+
 class HandObjectScene:
     """Mixin-style base for task scenes: one SimHand, a table, objects with deformation tracking.
 
@@ -532,5 +549,4 @@ class HandObjectScene:
         return obs
 
     def _check_finite(self) -> None:
-        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
-            raise FloatingPointError(f"scene {self.name}: simulation diverged at t = {self.time:.3f} s")
+        check_stable(self.model, self.data, self.name, self.time)

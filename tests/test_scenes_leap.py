@@ -208,6 +208,16 @@ def test_cup_stack_metrics_from_sim_state():
     assert m["n_deformed"] == 0 and m["n_grasp_failures"] == 0
 
 
+def test_an_unstable_simulation_is_an_error_not_a_silent_reset():
+    """MuJoCo answers a huge acceleration by resetting the state and printing a warning; the scene
+    must raise instead, naming the body, so no metric is read from a state that jumped."""
+    scene = make_scene("cup_stack", 0)
+    pos, quat = scene.hand.wrist_target()
+    scene.data.qfrc_applied[scene.objects["cup1"].dof_adr] = 1e40
+    with pytest.raises(FloatingPointError, match="unstable.*'cup1'"):
+        scene.step(SceneCommand(np.asarray(scene.hand.spec.open_pose, float), pos, quat))
+
+
 def _carrying(seed: int):
     """The demonstrator's cup_stack episode `seed`, stopped while it carries cup1 over to the tower."""
     scene = make_scene("cup_stack", 0)
