@@ -292,6 +292,7 @@ class StackOperator(PhaseOperator):
     CLEAR = 0.03  # m, carried cup's bottom above the tower's top while moving over
     BACK = 0.03  # m, wrist backs off along its -x after releasing
     DROP = 0.004  # m, the carried cup's bottom above the tower's top where the hand opens
+    LOST = 0.2  # m, a carried cup this far from the wrist has been dropped
 
     def setup(self, scene) -> None:
         super().setup(scene)
@@ -326,6 +327,11 @@ class StackOperator(PhaseOperator):
             Phase("retreat_up", 1.0, None, quat, hand="pre"),
         ]
 
+    def _dropped(self, view: dict) -> bool:
+        """Is the carried cup seen well away from the hand (LOST m from the wrist)?"""
+        gap = np.asarray(view[f"{self.carried}_pos"]) - np.asarray(view["wrist_pos"])
+        return bool(np.linalg.norm(gap) > self.LOST)
+
     def _next_phase(self, scene, view) -> None:
         super()._next_phase(scene, view)
         ph = self.phase
@@ -337,6 +343,12 @@ class StackOperator(PhaseOperator):
 
     def script(self, scene, view):
         ph = self.phase
+        if ph is not None and ph.name.startswith("carry") and self._dropped(view):
+            # seen to fall out of the hand: give this cup up and go on with the next one (chasing
+            # it would follow it off the table)
+            self.queue = [p for p in self.queue if p.obj != self.carried]
+            self.phase = None
+            ph = None
         if ph is not None and ph.name == "carry_move" and not self._phase_over():
             # watch the carried cup, not the hand: turn the wrist so the cup hangs upright (it tilts
             # in the grasp) and aim so the cup itself lands over the tower
