@@ -91,7 +91,8 @@ class Config:
     size: Literal["full", "smoke", "tiny"] | None = None
     """explicit size (overrides --smoke)"""
     only: tuple[str, ...] = ()
-    """experiments to run (default: all): calibration cup_stack board_wipe bottle_hold card_pick ablations"""
+    """experiments to run (default: all): calibration cup_stack board_wipe bottle_hold card_pick ablations,
+    or single ablations: agg kl_teleop kl_policy horizon"""
     workers: int = 2
     """worker processes for collection, training and episodes"""
     seed: int = 0
@@ -760,9 +761,12 @@ class WallClock:
 def main(cfg: Config) -> int:
 
     experiments = cfg.only or EXPERIMENTS
-    unknown = [e for e in experiments if e not in EXPERIMENTS]
+    unknown = [e for e in experiments if e not in EXPERIMENTS and e not in UNIT_SCENES]
     if unknown:
-        raise EvalError(f"unknown experiment(s) {unknown}; available: {', '.join(EXPERIMENTS)}")
+        raise EvalError(
+            f"unknown experiment(s) {unknown}; available: {', '.join(EXPERIMENTS)} "
+            f"(or single ablations: {', '.join(UNITS['ablations'])})"
+        )
     cfg.out.mkdir(parents=True, exist_ok=True)
     log_path = cfg.out / "eval.log"
 

@@ -206,6 +206,9 @@ def test_plan_covers_every_condition_with_paired_seeds():
     assert len({j.key for j in jobs}) == len(jobs)
     with pytest.raises(E.EvalError, match="unknown experiment"):
         E.main(E.Config(only=("juggling",)))
+    # one ablation at a time trains only what it needs (the aggregation ablation: nothing new)
+    assert [p.name for p in E._models_for(("agg",))] == ["bottle_current"]
+    assert {p.dataset for p in E._models_for(("kl_policy",))} == {"bottle"}
     # training demos: the bottle is filled at a near-constant rate to 250 g, as in the paper
     bottle_demos = E._dataset_jobs("bottle", cfg.sizes, 0)
     assert len(bottle_demos) == cfg.sizes.bottle_demos
