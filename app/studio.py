@@ -83,16 +83,17 @@ def hand_name(cfg: Config) -> str:
 
 
 def find_checkpoints(folder: Path, spec: HandSpec) -> dict[str, list[Path]]:
-    """CRP mode -> checkpoints in `folder` for this hand, by name: `<hand>_..._no_current.pt` is w/o current.
+    """CRP mode -> checkpoints in `folder` for this hand, by name: `<hand>_*.pt` (the spec's full name,
+    so a right Dex3 does not list the left one's), `<hand>_..._no_current.pt` is w/o current.
 
-    The layout is checked again when one is loaded (a mismatch is an error).
+    Hand, joint order and layout are checked again when one is loaded (a mismatch is an error).
     """
-    family = spec.name.split("_")[0]
+    prefix = f"{spec.name}_"
     out: dict[str, list[Path]] = {CRP_NO_CURRENT: [], CRP_CURRENT: []}
     if not Path(folder).is_dir():
         return out
     for path in sorted(Path(folder).glob("*.pt")):
-        if not path.name.startswith(family):
+        if not path.name.startswith(prefix):
             continue
         out[CRP_NO_CURRENT if "no_current" in path.stem else CRP_CURRENT].append(path)
     return out

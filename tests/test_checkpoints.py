@@ -52,6 +52,13 @@ def test_shipped_checkpoint_fits_its_hand_and_layout(name):
     assert np.all(out >= spec.lower_array) and np.all(out <= spec.upper_array)
 
 
+def test_the_studio_lists_only_the_checkpoints_of_its_own_hand():
+    right = find_checkpoints(FOLDER, get_hand("dex3_right"))
+    assert right[CRP_CURRENT] == [] and right[CRP_NO_CURRENT] == []  # the shipped Dex3 ones are left-hand
+    leap = find_checkpoints(FOLDER, get_hand("leap"))
+    assert [p.name for p in leap[CRP_CURRENT]] == ["leap_grasp_teleop.pt"]
+
+
 def test_every_checkpoint_in_the_folder_is_listed_here():
     assert sorted(p.name for p in FOLDER.glob("*.pt")) == sorted(SHIPPED)
 
