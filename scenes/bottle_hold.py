@@ -33,7 +33,6 @@ from scenes.base import Operator, Scene
 from scenes.objects import get_object
 from scenes.operators import ForceClosure, Phase, PhaseOperator, Synergy, VisualClosure, leap_wrap_synergy
 from scenes.scene_utils import (
-    Deformation,
     HandObjectScene,
     PlacedObject,
     add_object,
@@ -71,41 +70,6 @@ def lateral_synergy(spec) -> Synergy:
 def abduction_indices(spec) -> np.ndarray:
     """Indices of the LEAP abduction (MCP side) joints of the three fingers."""
     return np.array([spec.joint_index(f"{f}_mcp_side") for f in FINGERS])
-
-
-class HandContactForce(Deformation):
-    """`Deformation` whose per-tick hand contact force is read in one vectorised pass.
-
-    Same number as `scene_utils.contact_normal_forces(...).max()`: with elliptic cones a
-    contact's normal force is its first constraint row (what `mj_contactForce` returns as
-    element 0); contacts left out of the constraint (efc_address < 0) carry none. The wrapped
-    hand touches the bottle at ~30 contacts per tick, where the per-contact Python loop was
-    ~6 % of an episode. Objects with a yield force, and pyramidal cones, take the exact
-    `Deformation.update` path.
-    """
-
-    def __init__(self, bound, hand_bodies, model: mujoco.MjModel):
-        super().__init__(bound, hand_bodies)
-        self._hand_geom = np.isin(model.geom_bodyid, self.hand_bodies)
-        self._obj_geom = np.isin(model.geom_bodyid, bound.bodies)
-        self._fast = self.spec.yield_force is None and model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
-
-    def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
-        if not self._fast:
-            return super().update(model, data)
-        n = data.ncon
-        force = 0.0
-        if n:
-            geom = data.contact.geom[:n]
-            g1, g2 = geom[:, 0], geom[:, 1]
-            adr = data.contact.efc_address[:n]
-            hit = (
-                (self._hand_geom[g1] & self._obj_geom[g2]) | (self._hand_geom[g2] & self._obj_geom[g1])
-            ) & (adr >= 0)
-            if hit.any():
-                force = float(np.abs(data.efc_force[adr[hit]]).max())
-        self.peak_force = max(self.peak_force, force)
-        return force
 
 
 class BottleHoldScene(HandObjectScene, Scene):
@@ -163,7 +127,6 @@ class BottleHoldScene(HandObjectScene, Scene):
         self.wrist_start_pos = tuple(self.grasp_wrist(np.array([0.0, 0.0]))[0] + [0.0, -0.06, 0.0])
         self._build(physics_hz=physics_hz, noise=noise)
         self.bound = self.objects[BOTTLE]
-        self.deformation[BOTTLE] = HandContactForce(self.bound, self.hand_bodies, self.model)
         self.empty_core_kg = self.bound.base_mass
         self.reset(0)
 

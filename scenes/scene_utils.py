@@ -341,6 +341,35 @@ def contact_normal_forces(
     return np.asarray(forces)
 
 
+def max_contact_normal_force(
+    model: mujoco.MjModel, data: mujoco.MjData, geoms_a: np.ndarray, geoms_b: np.ndarray
+) -> float:
+    """N, the largest normal force of the active contacts between a geom in mask `geoms_a` and one in
+    mask `geoms_b` (bool (ngeom,)), 0 without any: `contact_normal_forces(...).max()` in one pass.
+
+    With elliptic cones a contact's normal force is its first constraint row, exactly what
+    `mj_contactForce` returns as element 0 (a contact outside the constraint, efc_address < 0,
+    carries none); other cones take the per-contact path.
+    """
+    n = data.ncon
+    if n == 0:
+        return 0.0
+    geom = data.contact.geom[:n]
+    g1, g2 = geom[:, 0], geom[:, 1]
+    hit = (geoms_a[g1] & geoms_b[g2]) | (geoms_a[g2] & geoms_b[g1])
+    if not hit.any():
+        return 0.0
+    if model.opt.cone != mujoco.mjtCone.mjCONE_ELLIPTIC:
+        out, best = np.zeros(6), 0.0
+        for i in np.flatnonzero(hit):
+            mujoco.mj_contactForce(model, data, int(i), out)
+            best = max(best, abs(out[0]))
+        return best
+    adr = data.contact.efc_address[:n][hit]
+    adr = adr[adr >= 0]
+    return float(np.abs(data.efc_force[adr]).max()) if adr.size else 0.0
+
+
 class Deformation:
     """Permanent deformation of one object from the peak hand contact force on it.
 
@@ -357,6 +386,7 @@ class Deformation:
         self.hand_bodies = np.asarray(hand_bodies)
         self.spec = bound.spec
         self.base_rgba: np.ndarray | None = None
+        self._geoms: tuple[np.ndarray, np.ndarray] | None = None  # (hand, object) masks, per model
         self.reset()
 
     def reset(self, model: mujoco.MjModel | None = None) -> None:
@@ -371,8 +401,12 @@ class Deformation:
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
         """Read this instant's largest hand contact force (N) on the object and grow the set."""
-        forces = contact_normal_forces(model, data, self.hand_bodies, self.bound.bodies)
-        force = float(forces.max()) if forces.size else 0.0
+        if self._geoms is None:
+            self._geoms = (
+                np.isin(model.geom_bodyid, self.hand_bodies),
+                np.isin(model.geom_bodyid, self.bound.bodies),
+            )
+        force = max_contact_normal_force(model, data, *self._geoms)
         self.peak_force = max(self.peak_force, force)
         if self.spec.yield_force is not None and force > self.spec.yield_force:
             new_set = (force - self.spec.yield_force) * self.spec.plastic_per_newton

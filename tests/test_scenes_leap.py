@@ -208,6 +208,25 @@ def test_cup_stack_metrics_from_sim_state():
     assert m["n_deformed"] == 0 and m["n_grasp_failures"] == 0
 
 
+def test_the_foam_cups_force_read_is_the_per_contact_number():
+    """`Deformation` reads the hand force from the constraint rows in one pass; on a fragile object
+    (whose set grows from that number) it equals the per-contact scan on every tick."""
+    from scenes.scene_utils import contact_normal_forces
+
+    scene = make_scene("grasp", 0, object="foam_cup")
+    op = make_operator("demonstrator", scene)
+    scene.reset(1)
+    op.reset(scene, 1)
+    d, touching = scene.deformation["foam_cup"], 0
+    while not scene.done:
+        cmd = op.act(scene)
+        scene.step(SceneCommand(scene.hand.spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
+        f = contact_normal_forces(scene.model, scene.data, d.hand_bodies, d.bound.bodies)
+        assert scene.contact_force("foam_cup") == (float(f.max()) if f.size else 0.0), scene.time
+        touching += f.size > 1
+    assert touching > 30
+
+
 def test_an_unstable_simulation_is_an_error_not_a_silent_reset():
     """MuJoCo answers a huge acceleration by resetting the state and printing a warning; the scene
     must raise instead, naming the body, so no metric is read from a state that jumped."""

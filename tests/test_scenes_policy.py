@@ -195,8 +195,8 @@ def test_bottle_outcome_comes_from_sim_state():
 
 
 def test_bottle_hand_force_matches_the_contact_scan():
-    """The bottle's vectorised hand-force read gives scene_utils' per-contact number, tick by tick,
-    through the approach, the wrap and the first of the pour."""
+    """The scenes' vectorised hand-force read (`Deformation`) gives the per-contact number, tick by
+    tick, through the bottle's approach, the wrap (~30 contacts) and the first of the pour."""
     scene = BottleHoldScene(load_g=250.0)
     scene.reset(2)
     op = make_operator("demonstrator", scene)
