@@ -452,8 +452,10 @@ _MAIN = {
 }
 
 
-_ABOUT = {"agg": "the aggregation window", "kl_teleop": "the KL weight", "kl_policy": "the KL weight"}
-_ABOUT |= {
+_ABOUT = {
+    "agg": "the aggregation window",
+    "kl_teleop": "the KL weight",
+    "kl_policy": "the KL weight",
     "horizon": "the horizon",
     "bottle_hold": "current versus no current",
     "card_pick": "current versus no current",

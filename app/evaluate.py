@@ -714,8 +714,8 @@ class WallClock:
         self.segments = list(before.get("segments", []))
         if not self.segments and before.get("total_s"):  # a file from before segments were kept
             self.segments.append({"started_utc": None, "seconds": float(before["total_s"]), "stages": {}})
-        self.mine = {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "seconds": 0.0}
-        self.mine["stages"] = {}
+        started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        self.mine = {"started_utc": started, "seconds": 0.0, "stages": {}}
         self.segments.append(self.mine)
         self.t0 = self.stage_t0 = time.perf_counter()
         self._lock = threading.Lock()
@@ -759,7 +759,6 @@ class WallClock:
 
 
 def main(cfg: Config) -> int:
-
     experiments = cfg.only or EXPERIMENTS
     unknown = [e for e in experiments if e not in EXPERIMENTS and e not in UNIT_SCENES]
     if unknown:

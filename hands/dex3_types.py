@@ -159,7 +159,7 @@ _DOMAINS: dict[int, tuple[str | None, object]] = {}
 
 
 def release(participant) -> None:
-    """Delete a DomainParticipant and everything under it (readers, writers, listeners) now.
+    """Delete a DomainParticipant (or Domain) and everything under it (readers, writers, listeners) now.
 
     cyclonedds-python deletes entities only when their Python objects are
     collected; a participant left to interpreter shutdown can have its
@@ -201,5 +201,4 @@ def close_domains() -> None:
     interpreter is still whole."""
     while _DOMAINS:
         _, (_, domain) = _DOMAINS.popitem()
-        if domain is not None:
-            domain.__del__()
+        release(domain)

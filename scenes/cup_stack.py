@@ -117,10 +117,8 @@ class CupStackScene(HandObjectScene, Scene):
             self.objects[name].set_pose(self.data, pos, yaw_quat(rng.uniform(-np.pi, np.pi)))
             self.start[name] = pos
         self.touch_age = {n: 1e9 for n in self.names}
-        self.carry = {
-            n: None for n in self.names
-        }  # (links, their heights on the cup) at pickup while carried
-        self.failed = {n: 0 for n in self.names}
+        # (links, their heights on the cup) at pickup, while carried
+        self.carry = {n: None for n in self.names}
         self.armed = {n: True for n in self.names}
         self.n_grasp_failures = 0
         self.stacked_since = None
@@ -154,13 +152,14 @@ class CupStackScene(HandObjectScene, Scene):
             level += 1
         return count
 
+    def _contact_bodies(self) -> tuple[np.ndarray, np.ndarray]:
+        """The two bodies of every active contact now ((ncon,) each)."""
+        geom = self.data.contact.geom[: self.data.ncon]
+        return self.model.geom_bodyid[geom[:, 0]], self.model.geom_bodyid[geom[:, 1]]
+
     def touching_links(self, name: str) -> np.ndarray:
         """Hand bodies in contact with cup `name` now."""
-        d, n = self.data, self.data.ncon
-        if n == 0:
-            return np.zeros(0, int)
-        geom = d.contact.geom[:n]
-        b1, b2 = self.model.geom_bodyid[geom[:, 0]], self.model.geom_bodyid[geom[:, 1]]
+        b1, b2 = self._contact_bodies()
         cup = self.objects[name].bodies
         links = np.concatenate([b1[np.isin(b2, cup)], b2[np.isin(b1, cup)]])
         return np.unique(links[np.isin(links, self.hand_bodies)])
@@ -173,13 +172,9 @@ class CupStackScene(HandObjectScene, Scene):
 
     def on_other_cup(self, name: str) -> bool:
         """Does cup `name` touch another cup (it has been set down on the tower)?"""
-        d, n = self.data, self.data.ncon
-        if n == 0:
-            return False
+        b1, b2 = self._contact_bodies()
         mine = self.objects[name].bodies
         others = np.concatenate([self.objects[o].bodies for o in self.names if o != name])
-        b1 = self.model.geom_bodyid[d.contact.geom[:n, 0]]
-        b2 = self.model.geom_bodyid[d.contact.geom[:n, 1]]
         return bool(
             np.any((np.isin(b1, mine) & np.isin(b2, others)) | (np.isin(b2, mine) & np.isin(b1, others)))
         )
@@ -216,7 +211,6 @@ class CupStackScene(HandObjectScene, Scene):
             slipped = abs(self.grip_shift(n)) > SLIP_TOL and not near_stack
             if dropped or slipped:
                 self.n_grasp_failures += 1
-                self.failed[n] += 1
                 self.carry[n] = None
             elif self.touch_age[n] > TOUCH_GRACE:  # released at the stack: transport over
                 self.carry[n] = None
@@ -379,17 +373,14 @@ class StackVisual(StackOperator):
     """Novice / skilled: the visual closure that waits to see the fingers stop (no force).
 
     `gentle` (x the episode's closing rate): a skilled operator closes slowly on a cup it
-    knows is fragile, so the fingers press less far in before the stall is seen; `firm`
-    (closure units) is added to the overshoot so that the slower closure still holds the cup.
+    knows is fragile, so the fingers press less far in before the stall is seen.
     """
 
     gentle = 1.0
-    firm = 0.0
 
     def setup(self, scene) -> None:
         super().setup(scene)
         self.p["close_rate"] *= self.gentle
-        self.p["overshoot"] += self.firm
         self.closure = StallClosure(self.synergy, self.p, self.dt)
 
 
@@ -400,7 +391,6 @@ class StackNovice(StackVisual):
 class StackSkilled(StackVisual):
     name = "skilled"
     gentle = 0.7
-    firm = 0.0
 
 
 OPERATORS = {"demonstrator": StackDemonstrator, "novice": StackNovice, "skilled": StackSkilled}
