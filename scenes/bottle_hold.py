@@ -329,7 +329,6 @@ class BottleOperator(PhaseOperator):
         grasp, quat = scene.grasp_wrist(xy)
         lift = self.rng.uniform(0.025, 0.04)
         return [
-            Phase("approach", 0.8, grasp + [0.0, -0.06, 0.0], quat, hand="pre"),
             Phase("insert", 0.8, grasp, quat, hand="pre"),
             Phase("close", 1.4, grasp, quat, hand="close", obj=BOTTLE, target=self.grip_base),
             Phase("carry_lift", 0.8, grasp + [0.0, 0.0, lift], quat, hand="hold", obj=BOTTLE),

@@ -226,6 +226,19 @@ def test_bottle_goal_pose_and_config_errors(bottle):
         BottleHoldScene(time_limit=5.0)
 
 
+def test_bottle_demonstrator_moves_from_the_first_tick(bottle):
+    """No idle wait at the start: a policy sees nothing that says when a wait would end, so a
+    demonstration that waits on a clock teaches it to stand still (measured: 0 of 12 grasps)."""
+    bottle.reset(3)
+    op = make_operator("demonstrator", bottle)
+    op.reset(bottle, 3)
+    start = bottle.hand.wrist_pose()[0]
+    for _ in range(6):  # 0.2 s
+        c = op.act(bottle)
+        bottle.step(SceneCommand(c.q_cmd, c.wrist_pos, c.wrist_quat))
+    assert c.wrist_pos[1] - start[1] > 2e-3  # toward the bottle (world +y), not standing by
+
+
 # --- card_pick ---------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def cards():
