@@ -46,7 +46,11 @@ REASONS = {
     "cup_stack": (
         "the novice and skilled operators are scripted models of people (visual-only closure, reaction "
         "delay, overshoot), not the paper's two users; the foam cup is an elastic-plastic model with a "
-        "yield force, and drops follow MuJoCo's soft-contact friction rather than real foam."
+        "yield force, and drops follow MuJoCo's soft-contact friction rather than real foam. The CRP "
+        "labels are the demonstrator's commands, as in the paper, but the scripted demonstrator "
+        "regulates the privileged contact force smoothly and seldom pushes past it and backs off, so "
+        "the grasp set holds few of the corrections people make that would teach the model to hold "
+        "back an operator who keeps closing."
     ),
     "board_wipe": (
         "erasing is modelled as marks cleared where the eraser presses above a force threshold; the real "
