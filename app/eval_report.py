@@ -705,6 +705,24 @@ def _clean(x):
     return x
 
 
+def _selection_lines(selection: dict) -> list[str]:
+    """How each policy model's checkpoint was chosen (validation rollouts; app/evaluate.py)."""
+    if not selection:
+        return []
+    lines = [
+        "Policy checkpoints are chosen by rollouts on validation seeds (none of them a trial seed), "
+        "not by the lowest held-out loss; successes per saved checkpoint (epoch: successes/trials):",
+        "",
+    ]
+    for name, rec in sorted(selection.items()):
+        n = len(rec.get("seeds", []))
+        cands = ", ".join(f"{c['epoch']}: {c['successes']}/{n}" for c in rec.get("candidates", []))
+        chosen = next((c for c in rec.get("candidates", []) if c["checkpoint"] == rec.get("selected")), None)
+        pick = f"epoch {chosen['epoch']}" if chosen else rec.get("selected")
+        lines.append(f"- `{name}` ({rec.get('task')}): {cands}; used: {pick}")
+    return lines + [""]
+
+
 def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta: dict) -> dict:
     """Write report.md, results.json and plots/ under `out`; returns the results dict."""
     out = Path(out)
@@ -731,6 +749,7 @@ def write_report(out: Path, outcomes: list[dict], calibration: dict | None, meta
                 stages[k] = stages.get(k, 0.0) + float(v)
         by_stage = ", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items()) or "not recorded"
         md += [f"Wall time over {len(segments)} segment(s) (runs into this folder): {by_stage}.", ""]
+    md += _selection_lines(meta.get("selection") or {})
     for note in meta.get("notes", []):
         md += [f"> note: {note}", ""]
     found_all: list[dict] = []

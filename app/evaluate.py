@@ -62,14 +62,22 @@ class Sizes:
     # press trials per finger; None: calibrate's default. calibrate holds out whole trials at random,
     # so very few (< ~6) can leave a finger without test trials.
     calibration_trials: int | None = None
+    # policy models (bottle, card): validation rollouts per saved checkpoint, which pick the checkpoint
+    # the experiments use (0: the lowest held-out loss, best.pt); a checkpoint every `select_every` epochs
+    select_trials: int = 0
+    select_every: int = 4
 
 
 SIZES: dict[str, Sizes] = {
-    "full": Sizes(50, 50, 100, 100, 150, 15, 15, 12, 52, 10, train_samples=800_000),
+    "full": Sizes(50, 50, 100, 100, 150, 15, 15, 12, 52, 10, train_samples=800_000, select_trials=8),
     # every experiment in minutes on two cores: small models, few demos, wide intervals
-    "smoke": Sizes(1, 2, 6, 6, 6, 2, 2, 1, 4, 1, epochs=3, model_scale="tiny", calibration_trials=12),
+    "smoke": Sizes(
+        1, 2, 6, 6, 6, 2, 2, 1, 4, 1, epochs=3, model_scale="tiny", calibration_trials=12, select_trials=1
+    ),
     # the test suite's size: every code path, minimal compute
-    "tiny": Sizes(1, 1, 2, 2, 2, 1, 1, 1, 1, 1, epochs=1, model_scale="tiny", calibration_trials=6),
+    "tiny": Sizes(
+        1, 1, 2, 2, 2, 1, 1, 1, 1, 1, epochs=1, model_scale="tiny", calibration_trials=6, select_trials=1
+    ),
 }
 
 EXPERIMENTS = ("calibration", "cup_stack", "board_wipe", "bottle_hold", "card_pick", "ablations")
@@ -330,6 +338,7 @@ def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
         kl_weight=plan.kl_weight,
         horizon=plan.horizon,
         motion_eps=0.01 if plan.layout.startswith("policy") else None,
+        **(_selection_train_args(s) if _selects(cfg, plan) else {}),
         seed=cfg.seed,
         resume=(out / "train_state.pt").exists(),
         progress=cfg.progress,
@@ -337,19 +346,113 @@ def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
     )
 
 
+# --- policy checkpoint selection -------------------------------------------------------------
+# A policy drives the hand closed-loop, and a lower held-out chunk loss does not mean a better
+# closed-loop policy (a known behaviour-cloning gap): on the 100-demo bottle set the checkpoint with
+# the lowest held-out loss (epoch 22) held the bottle at 250 g in 1 of 16 trials, an epoch-8
+# checkpoint of the same run in 9 of 16. So policy models are chosen, as robot-learning practice
+# does, by rollouts on validation seeds (disjoint from every trial seed) under the training condition.
+SELECT_CONDITIONS: dict[str, tuple[str, tuple[tuple[str, object], ...]]] = {
+    "bottle": ("bottle_hold", (("load_g", TRAIN_LOAD_G), ("random_rate", True))),
+    "card": ("card_pick", ()),
+}
+SELECT_SEED_BASE = 3_000_000
+SELECTION = "selection.json"
+
+
+def _selects(cfg: Config, plan: ModelPlan) -> bool:
+    return cfg.sizes.select_trials > 0 and plan.dataset in SELECT_CONDITIONS
+
+
+def _selection_train_args(sizes: Sizes) -> dict:
+    return {"checkpoint_every": sizes.select_every, "keep_checkpoints": 0}
+
+
+def selection_seeds(seed: int, n: int) -> list[int]:
+    return [SELECT_SEED_BASE + seed * 10_000 + i for i in range(n)]
+
+
+def _held_out_losses(out: Path) -> dict[int, float]:
+    """Epochs trained (1-based, as in epoch_XXXX.pt) -> held-out chunk loss, from metrics.jsonl."""
+    path = out / "metrics.jsonl"
+    if not path.exists():
+        raise EvalError(f"model {out.name}: {path} is missing; the checkpoints cannot be ranked")
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return {int(r["epoch"]) + 1: float(r["eval_ref"]) for r in rows}
+
+
+def pick_checkpoint(rows: list[dict]) -> dict:
+    """The candidate with the most validation successes; ties go to the lower held-out loss."""
+    if not rows:
+        raise EvalError("checkpoint selection: no candidates")
+    return max(rows, key=lambda r: (r["successes"], -r["eval_ref"], r["epoch"]))
+
+
+def select_checkpoint(out: Path, dataset: str, seeds: list[int], run=None) -> Path:
+    """Roll out every saved checkpoint of the policy in `out` on `seeds`; write OUT/selection.json
+    (every candidate's successes and held-out loss, the rule, the seeds) and return the chosen one.
+
+    run: EpisodeJob -> outcome dict (default `run_job`). A failed episode raises EvalError.
+    """
+    run = run or run_job
+    task, kwargs = SELECT_CONDITIONS[dataset]
+    losses = _held_out_losses(out)
+    paths = {int(p.stem.split("_")[1]): p for p in sorted(out.glob("epoch_*.pt"))}
+    best_epoch = min(losses, key=losses.get) if losses else None
+    if best_epoch is not None and best_epoch not in paths and (out / "best.pt").exists():
+        paths[best_epoch] = out / "best.pt"
+    if not paths:
+        raise EvalError(f"model {out.name}: no checkpoints in {out} to select from")
+    rows = []
+    for epoch, path in sorted(paths.items()):
+        wins = 0
+        for seed in seeds:
+            o = run(EpisodeJob("select", task, "selection", seed, checkpoint=str(path), scene_kwargs=kwargs))
+            if o.get("error"):
+                raise EvalError(
+                    f"model {out.name}: selection episode seed {seed} with {path.name}: {o['error']}"
+                )
+            wins += bool(o["metrics"]["success"])
+        loss = losses.get(epoch, float("inf"))
+        rows.append({"checkpoint": path.name, "epoch": epoch, "eval_ref": loss, "successes": wins})
+    chosen = pick_checkpoint(rows)
+    record = {
+        "rule": "most successes over the validation seeds; ties: lower held-out loss (eval_ref)",
+        "task": task,
+        "scene_kwargs": dict(kwargs),
+        "seeds": list(seeds),
+        "candidates": rows,
+        "selected": chosen["checkpoint"],
+    }
+    (out / SELECTION).write_text(json.dumps(record, indent=1))
+    return out / chosen["checkpoint"]
+
+
+def read_selection(out: Path) -> dict | None:
+    path = out / SELECTION
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def _train_one(args: tuple) -> tuple[str, str | None, str | None]:
-    """Train one model (in a worker); returns (name, best checkpoint, error)."""
+    """Train one model (in a worker), then pick a policy's checkpoint by validation rollouts when
+    `select` = (dataset, seeds) is given; returns (name, checkpoint to use, error)."""
     from crp.train import train
 
-    name, train_cfg = args
+    name, train_cfg, select = args
     out = Path(train_cfg.out)
     t0 = time.perf_counter()
     try:
         result = train(train_cfg)
     except Exception as exc:  # noqa: BLE001 - the experiments using it are reported unavailable
         return name, None, f"model {name}: training failed: {type(exc).__name__}: {exc}"
+    chosen = result.best_path
+    if select is not None:
+        try:
+            chosen = select_checkpoint(out, *select)
+        except Exception as exc:  # noqa: BLE001 - as above
+            return name, None, f"model {name}: checkpoint selection failed: {type(exc).__name__}: {exc}"
     (out / "done").write_text(f"{time.perf_counter() - t0:.1f} s\n")
-    return name, str(result.best_path), None
+    return name, str(chosen), None
 
 
 def build_models(
@@ -366,17 +469,21 @@ def build_models(
             problems[plan.name] = f"model {plan.name}: its dataset {plan.dataset!r} is not available"
             continue
         out = cfg.out / "models" / plan.name
+        selects = _selects(cfg, plan)
         if (out / "best.pt").exists() and (out / "done").exists():
-            paths[plan.name] = out / "best.pt"
-            continue
+            chosen = read_selection(out) if selects else None
+            if not selects or chosen is not None:
+                paths[plan.name] = out / (chosen["selected"] if chosen else "best.pt")
+                continue
         train_cfg = _train_config(cfg, plan, data[plan.dataset], out)
         if parallel:
             train_cfg = dataclasses.replace(train_cfg, threads=1, progress=False)
-        todo.append((plan, train_cfg))
+        select = (plan.dataset, selection_seeds(cfg.seed, cfg.sizes.select_trials)) if selects else None
+        todo.append((plan, train_cfg, select))
     if not todo:
         return paths, problems
-    log(f"models: training {len(todo)} ({', '.join(p.name for p, _ in todo)})")
-    args = [(plan.name, tc) for plan, tc in todo]
+    log(f"models: training {len(todo)} ({', '.join(p.name for p, _, _ in todo)})")
+    args = [(plan.name, tc, sel) for plan, tc, sel in todo]
     if parallel:
         with mp.get_context("spawn").Pool(min(cfg.workers, len(args))) as pool:
             results = list(pool.imap_unordered(_train_one, args))
@@ -828,6 +935,9 @@ def _run(cfg: Config, experiments: tuple[str, ...], size: str, clock: WallClock,
             name: [j.seed for j in _dataset_jobs(name, cfg.sizes, cfg.seed)] for name in sorted(data)
         },
         "models": {k: str(v) for k, v in models.items()},
+        "selection": {
+            k: sel for k, v in models.items() if (sel := read_selection(Path(v).parent)) is not None
+        },
         "workers": cfg.workers,
         "wall_s_this_run": this_run,
         "wall_s_total": clock.total,

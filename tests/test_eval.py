@@ -4,6 +4,7 @@ resume, and a tiny end-to-end run (calibration + board wiping + a scene that is 
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -305,3 +306,78 @@ def test_likely_reasons_come_from_the_numbers():
     ]
     text = R.explain("card_pick", R.aggregate("card_pick", fell), {"size": "full"})
     assert "never reached 'strict' in any condition (4 trials)" in text and "demos for" not in text
+
+
+def _fake_policy_run(out, epochs_saved, losses, best_epoch=None):
+    """A trained policy folder: metrics.jsonl rows, epoch_XXXX.pt files (empty: the fake rollouts
+    never load them) and best.pt."""
+    out.mkdir(parents=True)
+    rows = [{"epoch": e - 1, "eval_ref": loss} for e, loss in sorted(losses.items())]
+    (out / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    for e in epochs_saved:
+        (out / f"epoch_{e:04d}.pt").write_bytes(b"")
+    (out / "best.pt").write_bytes(b"")
+
+
+def test_policy_checkpoint_is_picked_by_validation_rollouts_not_held_out_loss(tmp_path):
+    out = tmp_path / "models" / "bottle_current"
+    # held-out loss falls every epoch; epoch 3 (not saved as epoch_0003.pt) is best.pt
+    _fake_policy_run(out, [2, 4], {1: 0.9, 2: 0.5, 3: 0.1, 4: 0.2})
+    wins = {"epoch_0002.pt": {10, 11}, "epoch_0004.pt": {10}, "best.pt": set()}
+    ran = []
+
+    def run(job):
+        name = Path(job.checkpoint).name
+        ran.append((name, job.seed, job.task, dict(job.scene_kwargs)["load_g"]))
+        return {"error": None, "metrics": {"success": job.seed in wins[name]}}
+
+    chosen = E.select_checkpoint(out, "bottle", [10, 11, 12], run=run)
+    assert chosen == out / "epoch_0002.pt"  # 2 of 3, although its held-out loss is the worst
+    assert {(n, s) for n, s, _, _ in ran} == {(n, s) for n in wins for s in (10, 11, 12)}
+    assert {(t, g) for _, _, t, g in ran} == {("bottle_hold", E.TRAIN_LOAD_G)}
+    rec = E.read_selection(out)
+    assert rec["selected"] == "epoch_0002.pt" and rec["seeds"] == [10, 11, 12]
+    assert {r["checkpoint"]: (r["epoch"], r["successes"]) for r in rec["candidates"]} == {
+        "epoch_0002.pt": (2, 2), "best.pt": (3, 0), "epoch_0004.pt": (4, 1)
+    }  # fmt: skip
+    # a tie goes to the lower held-out loss
+    assert E.pick_checkpoint(
+        [{"checkpoint": "a", "epoch": 2, "eval_ref": 0.5, "successes": 1},
+         {"checkpoint": "b", "epoch": 4, "eval_ref": 0.2, "successes": 1}]
+    )["checkpoint"] == "b"  # fmt: skip
+    # a failed rollout is an error naming the checkpoint, not a silent zero
+    with pytest.raises(E.EvalError, match="seed 10 with epoch_0002.pt: boom"):
+        E.select_checkpoint(out, "bottle", [10], run=lambda job: {"error": "boom", "metrics": None})
+    # validation seeds are none of the trial or demo seeds
+    cfg = E.Config(size="full")
+    trial = {s for u in E.UNIT_SCENES for s in E.unit_seeds(cfg, u)}
+    demos = {j.seed for name in ("bottle", "card") for j in E._dataset_jobs(name, cfg.sizes, 0)}
+    assert not set(E.selection_seeds(0, cfg.sizes.select_trials)) & (trial | demos)
+
+
+def test_a_selected_policy_is_reused_and_an_unselected_one_is_selected(tmp_path, monkeypatch):
+    cfg = E.Config(out=tmp_path, size="tiny", workers=1, progress=False)
+    plan = E.ModelPlan("bottle_current", "bottle", "policy")
+    out = tmp_path / "models" / plan.name
+    _fake_policy_run(out, [1], {1: 0.3})
+    (out / "done").write_text("1 s\n")
+    calls = []
+    monkeypatch.setattr(
+        E, "_train_one", lambda args: calls.append(args) or (args[0], str(out / "best.pt"), None)
+    )
+    paths, problems = E.build_models(cfg, [plan], {"bottle": tmp_path}, log=lambda m: None)
+    assert len(calls) == 1 and calls[0][2] == ("bottle", E.selection_seeds(0, 1))  # trained, never selected
+    assert calls[0][1].keep_checkpoints == 0 and calls[0][1].checkpoint_every == cfg.sizes.select_every
+    (out / E.SELECTION).write_text(json.dumps({"selected": "epoch_0001.pt"}))
+    calls.clear()
+    paths, problems = E.build_models(cfg, [plan], {"bottle": tmp_path}, log=lambda m: None)
+    assert not calls and paths == {plan.name: out / "epoch_0001.pt"} and not problems
+
+    from app.eval_report import _selection_lines
+
+    rec = {"task": "bottle_hold", "seeds": [1, 2], "selected": "epoch_0004.pt",
+           "candidates": [{"checkpoint": "epoch_0004.pt", "epoch": 4, "successes": 2},
+                          {"checkpoint": "best.pt", "epoch": 9, "successes": 0}]}  # fmt: skip
+    assert "- `bottle_current` (bottle_hold): 4: 2/2, 9: 0/2; used: epoch 4" in _selection_lines(
+        {plan.name: rec}
+    )
