@@ -5,7 +5,7 @@ scripted operator and writes through `app.recorder.Recorder`, in parallel
 worker processes (spawn: every worker builds its own MuJoCo scenes). Presets
 reproduce the paper's dataset compositions (appendix "Dataset Details"):
   paper:  50 `grasp` demos for each of the 10 objects + 50 `free_space` (550)
-  bottle: 100 `bottle_hold` demos (the scene draws the pour; the paper pours 250 g)
+  bottle: 100 `bottle_hold` demos, about 250 g poured at a near-constant rate (TRAINING_POUR)
   card:   150 `card_pick` demos
 File names are `<task>[_<object>]_s<seed>.h5`, so parallel workers never collide.
 """
@@ -63,6 +63,7 @@ def _target(task: str) -> str:
 
 def plan_jobs(cfg: Config) -> list[Job]:
     """The (task, object, seed) list for a config; seeds are unique within a run."""
+    kwargs: tuple[tuple[str, object], ...] = ()  # scene arguments of a preset's demos
     if cfg.preset is not None:
         if cfg.task is not None or cfg.object is not None:
             raise CollectError("--preset sets the tasks and objects itself; drop --task/--object")
@@ -72,6 +73,9 @@ def plan_jobs(cfg: Config) -> list[Job]:
             plan = [("grasp", obj, 50) for obj in OBJECTS] + [("free_space", None, 50)]
         elif cfg.preset == "bottle":
             plan = [("bottle_hold", None, 100)]
+            from scenes.bottle_hold import TRAINING_POUR
+
+            kwargs = tuple(TRAINING_POUR.items())
         else:
             plan = [("card_pick", None, 150)]
     else:
@@ -88,7 +92,16 @@ def plan_jobs(cfg: Config) -> list[Job]:
     for task, obj, count in plan:
         target = _target(task)
         for _ in range(count):
-            jobs.append(Job(task=task, object=obj, seed=seed, scene_target=target, operator=cfg.operator))
+            jobs.append(
+                Job(
+                    task=task,
+                    object=obj,
+                    seed=seed,
+                    scene_target=target,
+                    operator=cfg.operator,
+                    scene_kwargs=kwargs,
+                )
+            )
             seed += 1
     return jobs
 

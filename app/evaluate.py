@@ -85,7 +85,6 @@ LOADS_G = (0, 150, 250, 350)
 AGG_M = (1, 2, 3, 4)
 KL_WEIGHTS = (0.0, 1e-6, 1e-5, 1e-4)
 HORIZONS = (8, 10, 12, 16)
-TRAIN_LOAD_G = 250
 
 
 @dataclass(frozen=True)
@@ -208,6 +207,13 @@ def horizon_model(h: int) -> str:
     return "grasp_current" if h == 10 else f"grasp_current_h{h}"
 
 
+def _training_pour() -> tuple[tuple[str, object], ...]:
+    """The bottle demos' scene arguments: about 250 g at a near-constant rate (scenes.bottle_hold)."""
+    from scenes.bottle_hold import TRAINING_POUR
+
+    return tuple(TRAINING_POUR.items())
+
+
 def _dataset_jobs(name: str, sizes: Sizes, seed: int):
     """The collect jobs of dataset `name` (deterministic seeds, disjoint from the trial seeds)."""
     from app.collect import Job
@@ -228,8 +234,7 @@ def _dataset_jobs(name: str, sizes: Sizes, seed: int):
         plan = [("card_pick", None, sizes.card_demos)]
     else:
         raise EvalError(f"unknown dataset {name!r}")
-    # the paper pours about 250 g at a near-constant rate for the training demos
-    kwargs = (("load_g", float(TRAIN_LOAD_G)), ("random_rate", False)) if name == "bottle" else ()
+    kwargs = _training_pour() if name == "bottle" else ()
     jobs, s = [], base
     for task, obj, count in plan:
         for _ in range(count):
@@ -352,16 +357,18 @@ def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
 # the lowest held-out loss (epoch 22) held the bottle at 250 g in 1 of 16 trials, an epoch-8
 # checkpoint of the same run in 9 of 16. So policy models are chosen, as robot-learning practice
 # does, by rollouts on validation seeds (disjoint from every trial seed) under the training condition.
-SELECT_CONDITIONS: dict[str, tuple[str, tuple[tuple[str, object], ...]]] = {
-    "bottle": ("bottle_hold", (("load_g", TRAIN_LOAD_G), ("random_rate", True))),
-    "card": ("card_pick", ()),
-}
+def _select_condition(dataset: str) -> tuple[str, tuple[tuple[str, object], ...]]:
+    """Where a policy's checkpoints are rolled out: the training demos' condition."""
+    return {"bottle": ("bottle_hold", _training_pour()), "card": ("card_pick", ())}[dataset]
+
+
+SELECT_DATASETS = ("bottle", "card")
 SELECT_SEED_BASE = 3_000_000
 SELECTION = "selection.json"
 
 
 def _selects(cfg: Config, plan: ModelPlan) -> bool:
-    return cfg.sizes.select_trials > 0 and plan.dataset in SELECT_CONDITIONS
+    return cfg.sizes.select_trials > 0 and plan.dataset in SELECT_DATASETS
 
 
 def _selection_train_args(sizes: Sizes) -> dict:
@@ -395,7 +402,7 @@ def select_checkpoint(out: Path, dataset: str, seeds: list[int], run=None) -> Pa
     run: EpisodeJob -> outcome dict (default `run_job`). A failed episode raises EvalError.
     """
     run = run or run_job
-    task, kwargs = SELECT_CONDITIONS[dataset]
+    task, kwargs = _select_condition(dataset)
     losses = _held_out_losses(out)
     paths = {int(p.stem.split("_")[1]): p for p in sorted(out.glob("epoch_*.pt"))}
     best_epoch = min(losses, key=losses.get) if losses else None
@@ -590,7 +597,7 @@ def plan_episodes(cfg: Config, experiments: tuple[str, ...], models: dict[str, P
                         seed,
                         checkpoint=str(models["bottle_current"]),
                         M=m,
-                        scene_kwargs=(("load_g", TRAIN_LOAD_G), ("random_rate", False)),
+                        scene_kwargs=_training_pour(),
                         labels=(("M", m),),
                     )
                 )

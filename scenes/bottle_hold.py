@@ -43,6 +43,13 @@ from scenes.scene_utils import (
 
 G = 9.81
 BOTTLE = "bottle"
+# The training demos' pour, the paper's "about 250 g poured at a near-constant rate": each demo pours
+# at a steady rate of its own, the duration drawn from a narrow band round the nominal 5 s (a person
+# pouring by hand 100 times does not pour at one rate; the evaluation's random rates span 3-7.5 s).
+# Measured (250 g trials): trained on demos all at exactly 5 s, every saved checkpoint held the bottle
+# in 0-2 of 8 trials at random rates, and in 0-1 of 8 at the demos' own 5 s pour; trained on demos
+# with rates of their own, short runs held it in 3 of 8 (4-6 s band) and 9 of 16 (3-7.5 s).
+TRAINING_POUR = {"load_g": 250.0, "random_rate": True, "duration_range": (4.0, 6.0)}
 # Where the bottle's axis sits in the wrist frame at the grasp: ahead of the finger MCPs
 # (x), and one radius + finger radius + a small gap off the palm plane (z, palm side).
 GRASP_X = 0.11  # m

@@ -2,6 +2,7 @@
 resume, and a tiny end-to-end run (calibration + board wiping + a scene that is not there)."""
 
 import dataclasses
+import inspect
 import json
 import math
 from pathlib import Path
@@ -213,7 +214,13 @@ def test_plan_covers_every_condition_with_paired_seeds():
     # training demos: the bottle is filled at a near-constant rate to 250 g, as in the paper
     bottle_demos = E._dataset_jobs("bottle", cfg.sizes, 0)
     assert len(bottle_demos) == cfg.sizes.bottle_demos
-    assert all(dict(j.scene_kwargs) == {"load_g": 250.0, "random_rate": False} for j in bottle_demos)
+    from scenes.bottle_hold import TRAINING_POUR, BottleHoldScene
+
+    assert all(dict(j.scene_kwargs) == TRAINING_POUR for j in bottle_demos)
+    # near-constant: a steady pour per demo, its rate from a band inside the trials' random rates
+    test_lo, test_hi = inspect.signature(BottleHoldScene).parameters["duration_range"].default
+    lo, hi = TRAINING_POUR["duration_range"]
+    assert TRAINING_POUR["load_g"] == 250.0 and test_lo < lo < hi < test_hi
     grasp_demos = E._dataset_jobs("grasp", cfg.sizes, 0)
     assert len(grasp_demos) == 10 * cfg.sizes.grasp_per_object + cfg.sizes.free_space
     assert not {j.seed for j in grasp_demos} & {j.seed for j in jobs}  # demo seeds never test seeds
@@ -334,7 +341,7 @@ def test_policy_checkpoint_is_picked_by_validation_rollouts_not_held_out_loss(tm
     chosen = E.select_checkpoint(out, "bottle", [10, 11, 12], run=run)
     assert chosen == out / "epoch_0002.pt"  # 2 of 3, although its held-out loss is the worst
     assert {(n, s) for n, s, _, _ in ran} == {(n, s) for n in wins for s in (10, 11, 12)}
-    assert {(t, g) for _, _, t, g in ran} == {("bottle_hold", E.TRAIN_LOAD_G)}
+    assert {(t, g) for _, _, t, g in ran} == {("bottle_hold", 250.0)}  # the training demos' pour
     rec = E.read_selection(out)
     assert rec["selected"] == "epoch_0002.pt" and rec["seeds"] == [10, 11, 12]
     assert {r["checkpoint"]: (r["epoch"], r["successes"]) for r in rec["candidates"]} == {
