@@ -352,11 +352,11 @@ def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
 
 
 # --- policy checkpoint selection -------------------------------------------------------------
-# A policy drives the hand closed-loop, and a lower held-out chunk loss does not mean a better
-# closed-loop policy (a known behaviour-cloning gap): on the 100-demo bottle set the checkpoint with
-# the lowest held-out loss (epoch 22) held the bottle at 250 g in 1 of 16 trials, an epoch-8
-# checkpoint of the same run in 9 of 16. So policy models are chosen, as robot-learning practice
-# does, by rollouts on validation seeds (disjoint from every trial seed) under the training condition.
+# A policy drives the hand closed-loop, and the held-out chunk loss that picks best.pt is not what
+# the experiments measure: on the bottle and card sets, rollout success moves up and down from one
+# saved checkpoint to the next while the held-out loss keeps falling (selection.json of each run).
+# So policy models are chosen, as robot-learning practice does, by rollouts on validation seeds
+# (disjoint from every trial and demo seed) under the training demos' condition.
 def _select_condition(dataset: str) -> tuple[str, tuple[tuple[str, object], ...]]:
     """Where a policy's checkpoints are rolled out: the training demos' condition."""
     return {"bottle": ("bottle_hold", _training_pour()), "card": ("card_pick", ())}[dataset]
