@@ -228,7 +228,7 @@ def test_bottle_goal_pose_and_config_errors(bottle):
 
 def test_bottle_demonstrator_moves_from_the_first_tick(bottle):
     """No idle wait at the start: a policy sees nothing that says when a wait would end, so a
-    demonstration that waits on a clock teaches it to stand still (measured: 0 of 12 grasps)."""
+    demonstration that waits on a clock teaches it to stand still (traced: it stood or swung)."""
     bottle.reset(3)
     op = make_operator("demonstrator", bottle)
     op.reset(bottle, 3)
