@@ -57,8 +57,10 @@ REASONS = {
         "board, eraser compliance and G1 arm dynamics are not modelled, and the operators are scripted."
     ),
     "bottle_hold": (
-        "the pour is a mass schedule on a rigid bottle (no sloshing), slip is MuJoCo friction at soft "
-        "contacts, and the policy is trained on scripted demonstrations instead of human teleoperation."
+        "the Grasped column shows how often the policy got the bottle up at all: where it is low, the "
+        "limit is imitating the approach, closure and lift from 100 scripted demos, before any sensing "
+        "of the load. The pour is a mass schedule on a rigid bottle (no sloshing), slip is MuJoCo "
+        "friction at soft contacts, and the demos are scripted instead of human teleoperation."
     ),
     "card_pick": (
         "thin cards are rigid boxes with friction between them; real card bending, static charge and "
