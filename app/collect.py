@@ -13,6 +13,7 @@ File names are `<task>[_<object>]_s<seed>.h5`, so parallel workers never collide
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,9 +111,12 @@ def plan_jobs(cfg: Config) -> list[Job]:
 _WORKER: dict = {}  # per process: out dir, recorder, scenes by (task, object)
 
 
-def _init_worker(out: str) -> None:
+def _init_worker(out: str, parent: int | None = None) -> None:
     from app.recorder import Recorder
+    from app.workers import die_with_parent
 
+    if parent is not None:
+        die_with_parent(parent)
     _WORKER.clear()
     _WORKER["recorder"] = Recorder(out)
     _WORKER["scenes"] = {}
@@ -161,7 +165,7 @@ def collect(jobs: list[Job], out: Path, workers: int = 1, progress: bool = True)
             _WORKER["recorder"].close()
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out),)) as pool:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out), os.getpid())) as pool:
             for res in pool.imap_unordered(_run_job, jobs):
                 results.append(res)
                 bar.update()

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -492,7 +493,11 @@ def build_models(
     log(f"models: training {len(todo)} ({', '.join(p.name for p, _, _ in todo)})")
     args = [(plan.name, tc, sel) for plan, tc, sel in todo]
     if parallel:
-        with mp.get_context("spawn").Pool(min(cfg.workers, len(args))) as pool:
+        from app.workers import die_with_parent
+
+        ctx = mp.get_context("spawn")
+        n = min(cfg.workers, len(args))
+        with ctx.Pool(n, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             results = list(pool.imap_unordered(_train_one, args))
     else:
         results = [_train_one(a) for a in args]
@@ -699,9 +704,13 @@ def run_job(job: EpisodeJob) -> dict:
     return out
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int | None = None) -> None:
     import torch
 
+    from app.workers import die_with_parent
+
+    if parent is not None:
+        die_with_parent(parent)
     torch.set_num_threads(1)
 
 
@@ -755,7 +764,9 @@ def run_episodes(cfg: Config, jobs: list[EpisodeJob], log) -> list[dict]:
                 keep(run_job(job))
         elif todo:
             ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(
+                cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),)
+            ) as pool:
                 futures = [pool.submit(run_job, job) for job in todo]
                 try:
                     for fut in as_completed(futures):
