@@ -4,8 +4,9 @@
 worker processes. Killed with SIGTERM or SIGKILL, a parent runs no cleanup,
 and its workers would go on training or simulating for many minutes, unseen
 and competing for the cores with whatever runs next (measured: two training
-workers of a killed `eval` trained on for 25 min). `die_with_parent`, each worker's initializer, asks the Linux
-kernel to send the worker SIGTERM when its parent dies (PR_SET_PDEATHSIG).
+workers of a killed `eval` trained on for 25 min). `die_with_parent`, each
+worker's initializer, asks the Linux kernel to send the worker SIGTERM when its
+parent dies (PR_SET_PDEATHSIG).
 """
 
 from __future__ import annotations
