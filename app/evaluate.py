@@ -215,6 +215,11 @@ def _training_pour() -> tuple[tuple[str, object], ...]:
     return tuple(TRAINING_POUR.items())
 
 
+def _demo_kwargs(name: str) -> tuple[tuple[str, object], ...]:
+    """The scene arguments every demo of dataset `name` is recorded under."""
+    return _training_pour() if name == "bottle" else ()
+
+
 def _dataset_jobs(name: str, sizes: Sizes, seed: int):
     """The collect jobs of dataset `name` (deterministic seeds, disjoint from the trial seeds)."""
     from app.collect import Job
@@ -235,7 +240,7 @@ def _dataset_jobs(name: str, sizes: Sizes, seed: int):
         plan = [("card_pick", None, sizes.card_demos)]
     else:
         raise EvalError(f"unknown dataset {name!r}")
-    kwargs = _training_pour() if name == "bottle" else ()
+    kwargs = _demo_kwargs(name)
     jobs, s = [], base
     for task, obj, count in plan:
         for _ in range(count):
@@ -358,18 +363,20 @@ def _train_config(cfg: Config, plan: ModelPlan, data: Path, out: Path):
 # saved checkpoint to the next while the held-out loss keeps falling (selection.json of each run).
 # So policy models are chosen, as robot-learning practice does, by rollouts on validation seeds
 # (disjoint from every trial and demo seed) under the training demos' condition.
+SELECT_TASKS = {"bottle": "bottle_hold", "card": "card_pick"}  # policy dataset -> its scene
+
+
 def _select_condition(dataset: str) -> tuple[str, tuple[tuple[str, object], ...]]:
-    """Where a policy's checkpoints are rolled out: the training demos' condition."""
-    return {"bottle": ("bottle_hold", _training_pour()), "card": ("card_pick", ())}[dataset]
+    """Where a policy's checkpoints are rolled out: the training demos' scene and condition."""
+    return SELECT_TASKS[dataset], _demo_kwargs(dataset)
 
 
-SELECT_DATASETS = ("bottle", "card")
 SELECT_SEED_BASE = 3_000_000
 SELECTION = "selection.json"
 
 
 def _selects(cfg: Config, plan: ModelPlan) -> bool:
-    return cfg.sizes.select_trials > 0 and plan.dataset in SELECT_DATASETS
+    return cfg.sizes.select_trials > 0 and plan.dataset in SELECT_TASKS
 
 
 def _selection_train_args(sizes: Sizes) -> dict:
