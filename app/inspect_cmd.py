@@ -68,6 +68,9 @@ def summarise(path: Path) -> dict:
     measured (a real hand has no wrist)}; current_range: {hand: {joint: [min, max]}} of the raw
     current in the hand's unit.
     success_rate: share of episodes whose metrics carry a success flag (None if none do).
+    tags: {tag: episodes}; takes: [{"file", "frames", "success", "modes", "tags", "note"}] for the
+    episodes that switched assist mode or checkpoint, or carry tags or a note; "modes" is
+    [[from_frame, from_time_s, mode, checkpoint], ...], the runs of `/assist`.
     A LeRobot folder gives `crp.lerobot_summary.summarise_lerobot`'s summary (these keys and "format", ...).
     invalid: [{"file", "error" (the whole message, naming the file), "reason" (without the path)}].
     """
@@ -76,7 +79,8 @@ def summarise(path: Path) -> dict:
 
         return summarise_lerobot(Path(path))
     invalid, frames, duration, successes = [], 0, 0.0, []
-    tasks, hands, versions, absent = Counter(), Counter(), Counter(), Counter()
+    tasks, hands, versions, absent, tags = Counter(), Counter(), Counter(), Counter(), Counter()
+    takes = []
     ranges: dict[str, dict] = {}
     episodes = 0
     files = _files(Path(path))
@@ -95,6 +99,22 @@ def summarise(path: Path) -> dict:
         absent.update(ep.meta.absent_channels)
         if ep.meta.success is not None:
             successes.append(ep.meta.success)
+        tags.update(ep.meta.tags)
+        segments = ep.assist_segments()
+        if len(segments) > 1 or ep.meta.tags or ep.meta.note:
+            t0 = float(ep.time[0])
+            takes.append(
+                {
+                    "file": str(ep.path),
+                    "frames": ep.n_frames,
+                    "success": ep.meta.success,
+                    "modes": [
+                        [g.start, float(ep.time[g.start] - t0), g.mode, g.checkpoint] for g in segments
+                    ],
+                    "tags": list(ep.meta.tags),
+                    "note": ep.meta.note,
+                }
+            )
         if ep.n_frames:
             lo, hi = ep.current.min(axis=0), ep.current.max(axis=0)
             per = ranges.setdefault(ep.meta.hand, {j: [np.inf, -np.inf] for j in ep.meta.joint_names})
@@ -111,6 +131,8 @@ def summarise(path: Path) -> dict:
         "schema_versions": dict(versions),
         "absent_channels": dict(absent),
         "current_range": ranges,
+        "tags": dict(tags),
+        "takes": takes,
         "invalid": invalid,
     }
 
@@ -132,6 +154,20 @@ def _text(s: dict) -> str:
     for hand, per in s["current_range"].items():
         lines.append(f"current range ({hand}):")
         lines += [f"  {j:<16} {lo:10.3f} .. {hi:10.3f}" for j, (lo, hi) in per.items()]
+    if s.get("tags"):
+        lines.append("tags: " + ", ".join(f"{k} {v}" for k, v in s["tags"].items()))
+    for take in s.get("takes", ()):
+        success = {None: "unmarked", True: "success", False: "failure"}[take["success"]]
+        lines.append(f"{take['file']}: {take['frames']} frames, {success}")
+        if len(take["modes"]) > 1:
+            lines += [
+                f"  {t:7.2f} s (frame {i}): {mode}" + (f" [{ckpt}]" if ckpt else "")
+                for i, t, mode, ckpt in take["modes"]
+            ]
+        if take["tags"]:
+            lines.append("  tags: " + ", ".join(take["tags"]))
+        if take["note"]:
+            lines.append("  note: " + " ".join(take["note"].split()))
     for bad in s["invalid"]:
         lines.append(f"INVALID {bad['file']}: {bad['reason']}")
     return "\n".join(lines)

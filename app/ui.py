@@ -23,6 +23,7 @@ from app.security import OutsideRootError, inside_root
 from app.ui_control import ControlPanel, Handoff
 from app.ui_record import IDLE, RECORDING, STOPPED, RecordingSession
 from app.ui_scene import SceneView, SimSnapshot
+from crp.errors import EpisodeError
 from hands.spec import HandSpec
 from scenes.operators import min_jerk
 from teleop.assist import MODE_USES_CURRENT, MODES, RETARGETING, load_crp_assist
@@ -231,6 +232,9 @@ class StudioUI:
             self.outcome = gui.add_dropdown("Outcome", OUTCOMES, initial_value="unmarked")
             self.outcome.on_update(self._revert_if_viewer(lambda: None, self.outcome, lambda: self._outcome))
             self._outcome = "unmarked"
+            # stored in the take's file at Keep (attributes `tags`, `note`); kept for the next take
+            self.tags = gui.add_text("Tags", initial_value="", hint="comma-separated, e.g. slip, retry")
+            self.note = gui.add_text("Note", initial_value="", multiline=True, hint="what happened")
             self.keep = gui.add_button("Keep", color="green", visible=False)
             self.keep.on_click(lambda e: self._on_finish(e, True))
             self.discard = gui.add_button("Discard", color="gray", visible=False)
@@ -450,7 +454,10 @@ class StudioUI:
         try:
             outcome = self._outcome
             success = None if outcome == "unmarked" else outcome == "success"
-            self.ctx.session.finish(keep, success)
+            self.ctx.session.finish(keep, success, tags=self.tags.value, note=self.note.value)
+        except EpisodeError as exc:  # bad tags or note: the take stays stopped, to be kept once fixed
+            self._warn(f"recording: {exc}")
+            return
         except Exception as exc:
             self._warn(f"recording: {exc}")
         self.keep.visible = self.discard.visible = False

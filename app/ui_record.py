@@ -20,8 +20,9 @@ import threading
 from pathlib import Path
 
 from app.loop import ControlLoop, TickRecord
+from app.take_metrics import TakeTally
 from app.telemetry import episode_rrd_paths
-from crp.episode import WRIST_CHANNELS, Frame, Measurement, make_frame
+from crp.episode import WRIST_CHANNELS, Frame, Measurement, check_note, check_tags, make_frame, parse_tags
 from hands.errors import CatStudioError
 
 IDLE, RECORDING, STOPPED = "idle", "recording", "stopped"
@@ -46,12 +47,16 @@ class TakeFrames:
     On a real hand only the hand's state is measured; the wrist channels stay absent.
 
     scene: the loop's scene or None; telemetry: optional `Telemetry` that also gets every
-    tick that made a frame, for the take's .rrd.
+    tick that made a frame, for the take's .rrd; checkpoint_of: () -> the checkpoint behind the
+    mode running now ("" for none), asked on the loop thread for each frame's `assist`;
+    tally: optional `app.take_metrics.TakeTally` fed every frame (the take's metrics).
     """
 
-    def __init__(self, scene=None, telemetry=None):
+    def __init__(self, scene=None, telemetry=None, checkpoint_of=None, tally=None):
         self.scene = scene
         self.telemetry = telemetry
+        self.checkpoint_of = checkpoint_of if checkpoint_of is not None else (lambda: "")
+        self.tally = tally
         self._before: Measurement | None = None
 
     def _measure(self, record: TickRecord) -> Measurement:
@@ -66,7 +71,15 @@ class TakeFrames:
         frame = None
         if self._before is not None:
             wrist = None if record.wrist_pos is None else (record.wrist_pos, record.wrist_quat)
-            frame = make_frame(self._before, q_cmd=record.q_cmd, q_sent=record.q_ref, wrist_target=wrist)
+            frame = make_frame(
+                self._before,
+                q_cmd=record.q_cmd,
+                q_sent=record.q_ref,
+                wrist_target=wrist,
+                assist=(record.mode, self.checkpoint_of()),
+            )
+            if self.tally is not None:
+                self.tally.add(frame, record.held, self.scene)
             if self.telemetry is not None:
                 self.telemetry.submit_episode(record)
         self._before = self._measure(record)
@@ -94,6 +107,7 @@ class RecordingSession:
         self._recorder = None
         self._recorder_dir: Path | None = None
         self._path: Path | None = None
+        self._tally: TakeTally | None = None
         self._lock = threading.Lock()
         self._get_recorder()  # its writer process starts now, not at the first Record
 
@@ -122,10 +136,16 @@ class RecordingSession:
             self._path = rec.start(meta)
             if self.telemetry is not None:
                 self.telemetry.begin_episode(episode_rrd_paths(self._path)[0])
-            self.loop.attach_recorder(rec, TakeFrames(self.loop.scene, self.telemetry))
+            spec = self.loop.spec
+            self._tally = TakeTally(meta.control_hz, spec.joint_names, spec.current_unit)
+            frames = TakeFrames(self.loop.scene, self.telemetry, self._checkpoint, self._tally)
+            self.loop.attach_recorder(rec, frames)
             self.loop.log_event(f"recording started: {self._path.name}")
             self.state = RECORDING
             return self._path
+
+    def _checkpoint(self) -> str:
+        return str(self.loop.active_assist().checkpoint or "")
 
     def stop(self) -> int:
         """Stop feeding frames; returns how many the take has. Keep or discard next."""
@@ -145,21 +165,28 @@ class RecordingSession:
             return None
         return self._recorder.error
 
-    def finish(self, keep: bool, success: bool | None = None) -> Path | None:
-        """Keep (with the success mark, None for unmarked) or discard the stopped take.
+    def finish(
+        self, keep: bool, success: bool | None = None, tags: str | tuple[str, ...] = (), note: str = ""
+    ) -> Path | None:
+        """Keep (with the success mark, None for unmarked, and the operator's tags and note) or
+        discard the stopped take. The file's metrics are the take's (`app.take_metrics`).
 
-        Keep of a take whose recording failed raises TakeLostError (its partial files stay)."""
+        tags: a tuple, or the panel's comma-separated text. Tags or a note the file cannot hold
+        raise EpisodeError and leave the take stopped, to be kept once they are fixed. Keep of a
+        take whose recording failed raises TakeLostError (its partial files stay)."""
         from crp.recorder import RecorderError
 
         with self._lock:
             if self.state != STOPPED:
                 raise RecordingStateError(f"nothing to {'keep' if keep else 'discard'}: {self.state}")
-            metrics = {} if success is None else {"success": bool(success)}
+            tags = parse_tags(tags) if isinstance(tags, str) else check_tags(tags, "tags")
+            note = check_note(note, "note")
+            metrics = self._tally.metrics(success)
             self.state = IDLE
             final_rrd = episode_rrd_paths(self._path)[1]
             lost = None
             try:
-                path = self._recorder.stop(keep=keep, metrics=metrics)
+                path = self._recorder.stop(keep=keep, metrics=metrics, tags=tags, note=note)
                 if keep:
                     lost = self._saved_or_error()
             except RecorderError as exc:

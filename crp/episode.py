@@ -68,6 +68,12 @@ CURRENT_GUARD = "Current guard"  # a current-threshold controller, no learning (
 ASSIST_MODES: tuple[str, ...] = (RETARGETING, CRP_NO_CURRENT, CRP_CURRENT, CURRENT_GUARD)
 LEGACY_ASSIST_MODES = {"retarget": RETARGETING}  # schema 1 collected episodes
 
+# The assist mode per frame: dataset `/assist` holds, per frame, the row of the root attribute
+# `assist_table` (JSON list of [mode, checkpoint] pairs in order of first use) that ran. A batch
+# hands it to the writer as (mode, checkpoint) pairs (`Frame.assist`); the writer numbers them.
+ASSIST_KEY = "assist"
+MAX_TAGS, MAX_TAG_CHARS, MAX_NOTE_CHARS = 32, 64, 4000
+
 
 @dataclass(frozen=True)
 class Channel:
@@ -107,6 +113,7 @@ CHANNELS: tuple[Channel, ...] = (
     Channel("q_ref",                   "q_ref",        ("n",), "rad",          REQUIRED),
     Channel("wrist_target",            "wrist_target", (7,),   "m, wxyz",      ABSENT_OK),
     Channel("intent",                  "intent",       ("n",), "rad",          OPTIONAL),
+    Channel("assist",                  "assist",       (),     "index",        OPTIONAL),
 )
 # fmt: on
 CHANNEL = {c.key: c for c in CHANNELS}
@@ -124,10 +131,52 @@ ATTRIBUTES: dict[str, str] = {
     "schema_version": "int", "hand": "str", "joint_names": "str", "current_unit": "str",
     "control_hz": "float", "task": "str", "object": "str", "operator": "str", "assist_mode": "str",
     "checkpoint": "str", "seed": "int", "metrics": "str", "software_version": "str", "created": "str",
-    "recovered": "bool", "absent_channels": "str",
+    "recovered": "bool", "absent_channels": "str", "assist_table": "str", "tags": "str", "note": "str",
 }
 # fmt: on
 _STR_ATTRS = ("hand", "current_unit", "task", "object", "operator", "assist_mode", "checkpoint")
+
+
+def parse_tags(text: str) -> tuple[str, ...]:
+    """Operator tags from a comma-separated text ("slip, retry" -> ("slip", "retry")): stripped,
+    empty ones dropped, repeats kept once; EpisodeError if a tag is too long or there are too many."""
+    tags: list[str] = []
+    for part in str(text).split(","):
+        tag = " ".join(part.split())
+        if tag and tag not in tags:
+            tags.append(tag)
+    return check_tags(tags, "tags")
+
+
+def check_tags(tags: Sequence[str], where: str) -> tuple[str, ...]:
+    tags = tuple(tags)
+    if len(tags) > MAX_TAGS:
+        raise EpisodeError(f"{where}: {len(tags)} tags, expected at most {MAX_TAGS}")
+    for tag in tags:
+        if not isinstance(tag, str) or not tag.strip() or "," in tag or len(tag) > MAX_TAG_CHARS:
+            raise EpisodeError(
+                f"{where}: tag {tag!r} must be a non-empty text of at most {MAX_TAG_CHARS} characters "
+                "without commas"
+            )
+    if len(set(tags)) != len(tags):
+        raise EpisodeError(f"{where}: tags {list(tags)} repeat a tag")
+    return tags
+
+
+def check_note(note: str, where: str) -> str:
+    if not isinstance(note, str) or len(note) > MAX_NOTE_CHARS:
+        raise EpisodeError(f"{where}: the note must be a text of at most {MAX_NOTE_CHARS} characters")
+    return note
+
+
+def check_assist(pair, where: str) -> tuple[str, str]:
+    """A (mode, checkpoint) pair: mode one of ASSIST_MODES, checkpoint a text ("" for none)."""
+    if not (isinstance(pair, (tuple, list)) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
+        raise EpisodeError(f"{where}: assist {pair!r} must be a (mode, checkpoint) pair of texts")
+    mode = LEGACY_ASSIST_MODES.get(pair[0], pair[0])
+    if mode not in ASSIST_MODES:
+        raise EpisodeError(f"{where}: assist mode {pair[0]!r} is not one of {list(ASSIST_MODES)}")
+    return (mode, pair[1])
 
 
 def _check_absent(absent: Sequence[str], where: str) -> tuple[str, ...]:
@@ -161,9 +210,18 @@ class EpisodeMeta:
     schema_version: int = SCHEMA_VERSION
     recovered: bool = False
     absent_channels: tuple[str, ...] = ()  # datasets of WRIST_CHANNELS that were not measured
+    assist_table: tuple[tuple[str, str], ...] = ()  # (mode, checkpoint) rows `/assist` points into
+    tags: tuple[str, ...] = ()  # the operator's tags
+    note: str = ""  # the operator's free-text note
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "absent_channels", _check_absent(self.absent_channels, "EpisodeMeta"))
+        table = tuple(check_assist(p, "EpisodeMeta assist_table") for p in self.assist_table)
+        if len(set(table)) != len(table):
+            raise EpisodeError(f"EpisodeMeta: assist_table {[list(p) for p in table]} repeats a row")
+        object.__setattr__(self, "assist_table", table)
+        object.__setattr__(self, "tags", check_tags(self.tags, "EpisodeMeta"))
+        check_note(self.note, "EpisodeMeta")
 
     @classmethod
     def for_hand(cls, spec: HandSpec, **kwargs) -> EpisodeMeta:
@@ -192,6 +250,8 @@ class EpisodeMeta:
         d["joint_names"] = json.dumps(list(self.joint_names))
         d["metrics"] = json.dumps(self.metrics, sort_keys=True, default=_json_default)
         d["absent_channels"] = json.dumps(list(self.absent_channels))
+        d["assist_table"] = json.dumps([list(p) for p in self.assist_table])
+        d["tags"] = json.dumps(list(self.tags))
         return d
 
 
@@ -243,6 +303,9 @@ class Frame:
     sim:                privileged sim-only arrays by `/sim` name (fixed shapes within an episode)
     intent:             (n,) rad, the operator's own command where a demonstrator records it apart
                         from the corrected q_cmd (scenes.corrective, recipe "split"), else None
+    assist:             (mode, checkpoint) that produced the tick's command (mode one of
+                        ASSIST_MODES, checkpoint "" for none), or None where the writer does not
+                        say (then the episode's `assist_mode` attribute stands for every frame)
 
     Build it with `make_frame`, which names the `/sim` entries as the schema does.
     """
@@ -260,8 +323,11 @@ class Frame:
     goal: np.ndarray | None = None
     sim: dict = field(default_factory=dict)
     intent: np.ndarray | None = None
+    assist: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
+        if self.assist is not None:
+            object.__setattr__(self, "assist", check_assist(self.assist, f"frame at t={self.t}"))
         for name in ("q", "dq", "current", "q_cmd", "q_ref", *_MAY_BE_NONE):
             value = getattr(self, name)
             if value is None and name not in _MAY_BE_NONE:
@@ -301,12 +367,14 @@ def make_frame(
     q_sent: np.ndarray,
     wrist_target: tuple[np.ndarray, np.ndarray] | None,
     intent: np.ndarray | None = None,
+    assist: tuple[str, str] | None = None,
 ) -> Frame:
     """The frame of one tick: what it acted on (`measured`) and what it issued.
 
     q_cmd: (n,) rad, the operator's command; q_sent: (n,) rad, the target the hand actually got
     (`Hand.command`'s return); wrist_target: (pos (3,) m, quat (4,) wxyz) sent, or None;
-    intent: (n,) rad, the operator's uncorrected command where it differs from q_cmd, or None.
+    intent: (n,) rad, the operator's uncorrected command where it differs from q_cmd, or None;
+    assist: (mode, checkpoint) that issued the command (`Frame.assist`).
     """
     sim: dict[str, np.ndarray] = {}
     if measured.fingertip_forces is not None:
@@ -330,6 +398,7 @@ def make_frame(
         goal=measured.goal,
         sim=sim,
         intent=intent,
+        assist=assist,
     )
 
 
@@ -337,7 +406,8 @@ def columns(frames: Sequence[Frame]) -> dict[str, np.ndarray]:
     """Stack frames into the episode's datasets (keys of `CHANNELS` and `sim/<name>`).
 
     A channel that is None in every frame is left out (the writer checks that against the
-    episode's `absent_channels`); None in only some frames is an EpisodeError.
+    episode's `absent_channels`); None in only some frames is an EpisodeError. `assist` comes as
+    a list of (mode, checkpoint) pairs, which `EpisodeWriter.append` numbers.
     """
     if not frames:
         raise EpisodeError("columns() needs at least one frame")
@@ -349,6 +419,9 @@ def columns(frames: Sequence[Frame]) -> dict[str, np.ndarray]:
             continue
         if missing:
             raise EpisodeError(f"frames carry {ch.key!r} in some ticks and not in others ({missing} lack it)")
+        if ch.key == ASSIST_KEY:
+            cols[ch.key] = list(values)
+            continue
         cols[ch.key] = np.asarray(values, dtype=DTYPE) if ch.shape == () else np.stack(values)
     names = frames[0].sim.keys()
     if any(len(f.sim) != len(names) for f in frames):
@@ -428,7 +501,24 @@ class EpisodeWriter:
                 dtype=DTYPE,
             )
 
+    def _number_assist(self, pairs) -> np.ndarray:
+        """(b,) rows of `meta.assist_table` for (mode, checkpoint) pairs; new pairs get new rows,
+        and the attribute is rewritten before the batch is flushed (a partial file stays whole)."""
+        table = list(self.meta.assist_table)
+        rows = np.empty(len(pairs), dtype=DTYPE)
+        for i, pair in enumerate(pairs):
+            pair = check_assist(pair, f"{self.path}: batch row {i}")
+            if pair not in table:
+                table.append(pair)
+            rows[i] = table.index(pair)
+        if len(table) != len(self.meta.assist_table):
+            self.meta = replace(self.meta, assist_table=tuple(table))
+            self._file.attrs["assist_table"] = self.meta.to_attrs()["assist_table"]
+        return rows
+
     def append(self, batch: dict[str, np.ndarray]) -> None:
+        if ASSIST_KEY in batch:
+            batch = {**batch, ASSIST_KEY: self._number_assist(batch[ASSIST_KEY])}
         if not self._datasets:
             self._create(batch)
         if set(batch) != set(self._datasets):
@@ -455,10 +545,18 @@ class EpisodeWriter:
         """Make everything appended so far durable against a crash of this process."""
         self._file.flush()
 
-    def finish(self, metrics: dict | None = None) -> None:
-        """Write the final metrics (JSON) and close the file."""
+    def finish(
+        self, metrics: dict | None = None, tags: Sequence[str] | None = None, note: str | None = None
+    ) -> None:
+        """Write the final metrics (JSON), the operator's tags and note (None: the meta's), close."""
+        final = self.meta
         if metrics is not None:
-            self._set_attrs(replace(self.meta, metrics=dict(metrics)))
+            final = replace(final, metrics=dict(metrics))
+        if tags is not None:
+            final = replace(final, tags=tuple(tags))
+        if note is not None:
+            final = replace(final, note=note)
+        self._set_attrs(final)
         self._file.close()
 
     def abort(self) -> None:
@@ -470,10 +568,11 @@ class EpisodeWriter:
 
 
 def write_episode(path: str | Path, meta: EpisodeMeta, arrays: dict[str, np.ndarray]) -> Path:
-    """Write a whole episode at once (synthetic data, tests). `arrays` keyed as in `EpisodeWriter`."""
+    """Write a whole episode at once (synthetic data, tests). `arrays` keyed as in `EpisodeWriter`
+    (`assist`: a list of (mode, checkpoint) pairs)."""
     writer = EpisodeWriter(path, meta)
     try:
-        writer.append({k: np.asarray(v, dtype=DTYPE) for k, v in arrays.items()})
+        writer.append({k: v if k == ASSIST_KEY else np.asarray(v, dtype=DTYPE) for k, v in arrays.items()})
         writer.finish(meta.metrics)
     except BaseException:
         writer.abort()
@@ -482,6 +581,16 @@ def write_episode(path: str | Path, meta: EpisodeMeta, arrays: dict[str, np.ndar
 
 
 # --- reading: every file is validated against the tables above, through crp.episode_checks -------
+@dataclass(frozen=True)
+class AssistSegment:
+    """Frames [start, stop) ran assist `mode` with `checkpoint` ("" for none)."""
+
+    start: int
+    stop: int
+    mode: str
+    checkpoint: str
+
+
 @dataclass(frozen=True)
 class Episode:
     """One demonstration read back from disk. Shapes as in `CHANNELS`; a channel the file lacks
@@ -500,7 +609,23 @@ class Episode:
     wrist_target: np.ndarray | None = None
     goal: np.ndarray | None = None
     intent: np.ndarray | None = None
+    assist: np.ndarray | None = None  # (T,) rows of meta.assist_table; None: meta.assist_mode throughout
     sim: dict = field(default_factory=dict)
+
+    def assist_segments(self) -> list[AssistSegment]:
+        """The runs of one (mode, checkpoint), in order; a file without `/assist` (written before
+        the mode was stored per frame, or by a writer that does not give it) is one run of its
+        `assist_mode` and `checkpoint` attributes."""
+        if self.assist is None:
+            return [AssistSegment(0, self.n_frames, self.meta.assist_mode, self.meta.checkpoint)]
+        rows = self.assist.astype(np.int64)
+        starts = [0, *(np.flatnonzero(np.diff(rows)) + 1).tolist()]
+        ends = [*starts[1:], self.n_frames]
+        return [AssistSegment(a, b, *self.meta.assist_table[rows[a]]) for a, b in zip(starts, ends)]
+
+    def mode_per_frame(self) -> list[str]:
+        """(T,) the assist mode that produced each frame's command."""
+        return [s.mode for s in self.assist_segments() for _ in range(s.start, s.stop)]
 
     @property
     def n_frames(self) -> int:
@@ -513,7 +638,7 @@ class Episode:
 
 
 _PARSE = {"int": checks.as_int, "float": checks.as_float, "str": checks.as_str, "bool": checks.as_bool}
-_OPTIONAL_ATTRS = ("recovered",)  # absent: False
+_OPTIONAL_ATTRS = ("recovered", "assist_table", "tags", "note")  # absent: False, [], [], ""
 
 
 def _read_attrs(f: h5py.File, path: Path) -> dict:
@@ -559,7 +684,16 @@ def _read_meta(f: h5py.File, path: Path) -> EpisodeMeta:
     absent = (
         checks.as_name_list(a["absent_channels"], "absent_channels", where) if "absent_channels" in a else ()
     )
+    table = checks.as_json(a.get("assist_table", "[]"), "assist_table", where, list, "a JSON list")
+    table = tuple(check_assist(p, f"{where}: attribute 'assist_table'") for p in table)
+    tags = check_tags(checks.as_name_list(a.get("tags", "[]"), "tags", where), f"{where}: attribute 'tags'")
+    note = check_note(a.get("note", ""), f"{where}: attribute 'note'")
+    if len(set(table)) != len(table):
+        raise EpisodeError(f"{path}: attribute 'assist_table' {[list(p) for p in table]} repeats a row")
     return EpisodeMeta(
+        assist_table=table,
+        tags=tags,
+        note=note,
         joint_names=checks.as_name_list(a["joint_names"], "joint_names", where),
         control_hz=a["control_hz"],
         seed=a["seed"],
@@ -646,6 +780,23 @@ def _sim_datasets(f: h5py.File, path: Path, groups: dict) -> dict[str, h5py.Data
     return found
 
 
+def _check_assist_rows(rows: np.ndarray | None, meta: EpisodeMeta, path: Path) -> None:
+    n = len(meta.assist_table)
+    if rows is None:
+        if n:
+            raise MissingKeyError(
+                f"{path}: attribute 'assist_table' has {n} rows but dataset {ASSIST_KEY!r} is missing"
+            )
+        return
+    bad = (rows != np.round(rows)) | (rows < 0) | (rows >= n)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise EpisodeError(
+            f"{path}: dataset {ASSIST_KEY!r} frame {i} holds {float(rows[i])!r}, expected a row of attribute "
+            f"'assist_table' (an integer in 0..{n - 1})"
+        )
+
+
 def read_episode(path: str | Path, hand: str | None = None) -> Episode:
     """Read and validate one episode file (any schema version up to SCHEMA_VERSION).
 
@@ -680,12 +831,15 @@ def read_episode(path: str | Path, hand: str | None = None) -> Episode:
             raise EpisodeError(f"{path}: dataset {key!r} holds non-finite values")
     if T > 1 and not np.all(np.diff(arrays["time"]) > 0):
         raise EpisodeError(f"{path}: dataset 'time' is not strictly increasing")
+    _check_assist_rows(arrays.get(ASSIST_KEY), meta, path)
     fields = {CHANNEL[k].field: arrays.get(k) for k in CHANNEL}
     return Episode(path=path, meta=meta, sim=sim, **fields)
 
 
 __all__ = [
     "ABSENT_OK",
+    "ASSIST_KEY",
+    "AssistSegment",
     "ASSIST_MODES",
     "CURRENT_GUARD",
     "ATTRIBUTES",
@@ -708,9 +862,13 @@ __all__ = [
     "SIM_FINGERTIP_FORCES",
     "SchemaVersionError",
     "WRIST_CHANNELS",
+    "check_assist",
+    "check_note",
+    "check_tags",
     "check_writable",
     "columns",
     "make_frame",
+    "parse_tags",
     "read_episode",
     "read_meta",
     "sim_observation_entries",

@@ -29,7 +29,7 @@ from typing import Annotated, Literal
 import h5py
 import tyro
 
-from crp.episode import SOFTWARE_VERSION, read_episode
+from crp.episode import ASSIST_KEY, SOFTWARE_VERSION, read_episode
 from crp.lerobot import (
     CODEBASE_VERSION,
     DEFAULT_CHUNK_SIZE,
@@ -91,17 +91,18 @@ def _check_paths(src: Path, out: Path, overwrite: bool) -> None:
 def _fingerprint(path: Path, include_sim: bool) -> tuple | None:
     """(hand, control_hz, ((dataset, trailing shape), ...)) of an episode file: what decides whether
     episodes can share one LeRobot dataset. Reads attributes and shapes only; None if unreadable
-    (the full validation reports why)."""
+    (the full validation reports why). `/assist` is left out: it is exported per episode (as
+    `cat_studio/assist_segments`), so files from before it join the others."""
+
+    def keep(name: str, obj) -> bool:
+        if not isinstance(obj, h5py.Dataset) or name == ASSIST_KEY:
+            return False
+        return include_sim or not name.startswith("sim/")
+
     try:
         with h5py.File(path, "r") as f:
             shapes: list = []
-            f.visititems(
-                lambda name, obj: (
-                    shapes.append((name, obj.shape[1:]))
-                    if isinstance(obj, h5py.Dataset) and (include_sim or not name.startswith("sim/"))
-                    else None
-                )
-            )
+            f.visititems(lambda name, obj: shapes.append((name, obj.shape[1:])) if keep(name, obj) else None)
             return str(f.attrs.get("hand")), float(f.attrs.get("control_hz", "nan")), tuple(sorted(shapes))
     except (OSError, ValueError, TypeError):
         return None

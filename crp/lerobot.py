@@ -320,6 +320,9 @@ EPISODE_EXTRAS = {
     "cat_studio/operator": pa.string(),
     "cat_studio/assist_mode": pa.string(),
     "cat_studio/checkpoint": pa.string(),
+    "cat_studio/assist_segments": pa.string(),  # JSON [[from_frame, to_frame, mode, checkpoint], ...]
+    "cat_studio/tags": pa.string(),  # JSON list of the operator's tags
+    "cat_studio/note": pa.string(),  # the operator's note
     "cat_studio/seed": pa.int64(),
     "cat_studio/success": pa.bool_(),  # null when the metrics carry no success flag
     "cat_studio/metrics": pa.string(),  # JSON object
@@ -339,6 +342,11 @@ def episode_extras(ep: Episode, source: str) -> dict:
         "cat_studio/operator": m.operator,
         "cat_studio/assist_mode": m.assist_mode,
         "cat_studio/checkpoint": m.checkpoint,
+        "cat_studio/assist_segments": json.dumps(
+            [[g.start, g.stop, g.mode, g.checkpoint] for g in ep.assist_segments()]
+        ),
+        "cat_studio/tags": json.dumps(list(m.tags)),
+        "cat_studio/note": m.note,
         "cat_studio/seed": int(m.seed),
         "cat_studio/success": m.success,
         "cat_studio/metrics": json.dumps(m.metrics, sort_keys=True),

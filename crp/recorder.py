@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
-from crp.episode import EpisodeError, EpisodeMeta, Frame, check_writable, columns
+from crp.episode import EpisodeError, EpisodeMeta, Frame, check_note, check_tags, check_writable, columns
 from crp.writer_process import WriterError, WriterProcess, file_in_use
 from hands.errors import CatStudioError
 
@@ -152,18 +152,26 @@ class Recorder:
             raise RecorderError("add_frame() while not recording; call start() first")
         inbox.append(frame)  # deque.append is atomic: the writer drains from the other end
 
-    def stop(self, keep: bool = True, metrics: dict | None = None) -> Path | None:
+    def stop(
+        self, keep: bool = True, metrics: dict | None = None, *, tags: tuple[str, ...] = (), note: str = ""
+    ) -> Path | None:
         """End the episode without waiting for the disk.
 
-        keep=True: the writer finishes the file (with `metrics` as its metrics
-        attribute) and renames it to the returned path; `wait()` to be sure it is there.
+        keep=True: the writer finishes the file (with `metrics` as its metrics attribute, the
+        operator's `tags` and `note`) and renames it to the returned path; `wait()` to be sure it
+        is there. Tags or a note the file cannot hold raise RecorderError before anything is
+        stopped (the take goes on recording).
         Raises RecorderError if the recording had failed (the take is then left as a partial).
         keep=False: the take is deleted, a failed one too (its partial frees the disk); returns None.
         """
         if self._active is None:
             raise RecorderError("stop() while not recording")
+        try:
+            extra = {"tags": check_tags(tags, "tags"), "note": check_note(note, "note")}
+        except EpisodeError as exc:
+            raise RecorderError(f"{self._active.name}: {exc}") from None
         final, self._active, self._inbox = self._active, None, None
-        self._queue.put(("stop", keep, metrics))
+        self._queue.put(("stop", keep, metrics, extra))
         if not keep:
             self._reserved.discard(final)
             return None
@@ -244,7 +252,7 @@ class Recorder:
                     take.opened = True
                 elif msg[0] == "stop":
                     if take is not None:
-                        self._finish(take, keep=msg[1], metrics=msg[2])
+                        self._finish(take, keep=msg[1], metrics=msg[2], extra=msg[3])
                     take = None
                 elif msg[0] == "abandon":
                     if take is not None and not take.failed:
@@ -272,7 +280,7 @@ class Recorder:
             take.n_frames = self._writer.call("append", columns(batch))  # appended and flushed
         take.last_flush = time.monotonic()
 
-    def _finish(self, take: _Take, keep: bool, metrics: dict | None) -> None:
+    def _finish(self, take: _Take, keep: bool, metrics: dict | None, extra: dict) -> None:
         if take.failed:  # the error was reported; the writer process is gone or has closed the file
             if not keep:
                 take.partial.unlink(missing_ok=True)
@@ -284,7 +292,7 @@ class Recorder:
         if take.n_frames == 0:
             self._writer.call("discard")  # an empty file is no episode: nothing to recover either
             raise RecorderError(f"{take.final.name}: stop(keep=True) with no frames recorded; nothing saved")
-        self._writer.call("finish", metrics, take.final)
+        self._writer.call("finish", metrics, take.final, extra)
 
     def _fail(self, take: _Take | None, exc: Exception) -> None:
         where = take.partial if take is not None else self.out_dir

@@ -86,7 +86,9 @@ def run_episode(
     max_frames = math.ceil(max_time_factor * scene.time_limit / dt) + 1
     path = None
     if recorder is not None:
-        path = recorder.start(meta or default_meta(scene, operator, assist, seed), name=name)
+        meta = meta or default_meta(scene, operator, assist, seed)
+        path = recorder.start(meta, name=name)
+        mode = (meta.assist_mode, meta.checkpoint)  # one mode for the whole rollout, stored per frame
     frames, t0 = 0, time.perf_counter()
     try:
         while not scene.done:
@@ -115,6 +117,7 @@ def run_episode(
                         q_sent=q_sent,
                         wrist_target=(cmd.wrist_pos, cmd.wrist_quat),
                         intent=cmd.intent,
+                        assist=mode,
                     )
                 )
             frames += 1

@@ -52,6 +52,7 @@ def _arrays(n: int, T: int, seed: int = 0, goal: bool = True) -> dict:
     if goal:  # the optional datasets with it
         a["observations/goal"] = rng.normal(size=(T, 9))
         a["intent"] = rng.normal(size=(T, n))
+        a["assist"] = [("Retargeting", "")] * (T // 2) + [("CRP w/ current", "ck.pt")] * (T - T // 2)
     return a
 
 
@@ -320,6 +321,7 @@ def test_make_frame_names_the_sim_entries_and_columns_stack_them():
             q_sent=np.full(16, i + 3),
             wrist_target=(np.zeros(3), np.array([0, 1.0, 0, 0])),
             intent=np.full(16, i + 1),
+            assist=("Retargeting", ""),
         )  # fmt: skip
         for i in range(3)
     ]
@@ -341,6 +343,7 @@ def test_a_frame_without_wrist_leaves_the_wrist_channels_out():
     assert set(columns(frames)) == {c.key for c in CHANNELS} - set(WRIST_CHANNELS) - {
         "observations/goal",
         "intent",
+        "assist",
     }
 
 
@@ -352,3 +355,45 @@ def test_columns_refuse_a_channel_that_comes_and_goes():
         columns([with_goal, without])
     with pytest.raises(EpisodeError, match="q_ref is None"):
         Frame(0.0, *[np.zeros(16)] * 4, None, None, None, None, None)
+
+
+def test_the_assist_mode_round_trips_per_frame_and_older_files_read_as_one_run(tmp_path):
+    arrays = _arrays(16, 6)
+    path = write_episode(tmp_path / "ep.h5", _meta(tags=("slip",), note="n"), arrays)
+    ep = read_episode(path)
+    assert ep.mode_per_frame() == [RETARGETING] * 3 + [CRP_CURRENT] * 3
+    assert ep.meta.assist_table == ((RETARGETING, ""), (CRP_CURRENT, "ck.pt"))
+    assert (ep.meta.tags, ep.meta.note) == (("slip",), "n")
+    # a file from before /assist, assist_table, tags and note: one run of its assist_mode attribute
+    with h5py.File(path, "a") as f:
+        del f["assist"]
+        for key in ("assist_table", "tags", "note"):
+            del f.attrs[key]
+    old = read_episode(path)
+    assert old.assist is None and old.meta.tags == () and old.meta.note == ""
+    assert [(g.start, g.stop, g.mode) for g in old.assist_segments()] == [(0, 6, old.meta.assist_mode)]
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda f: f["assist"].__setitem__(2, 5.0), r"'assist' frame 2 holds 5\.0, expected a row .*0\.\.1"),
+        (lambda f: f["assist"].__setitem__(0, 0.5), r"'assist' frame 0 holds 0\.5"),
+        (lambda f: f.__delitem__("assist"), r"'assist_table' has 2 rows but dataset 'assist' is missing"),
+        (lambda f: f.attrs.__setitem__("assist_table", '[["Telepathy", ""]]'), r"'Telepathy' is not one of"),
+        (lambda f: f.attrs.__setitem__("tags", '["a", "a"]'), r"'tags'.*distinct names"),
+        (lambda f: f.attrs.__setitem__("tags", '["a,b"]'), r"tag 'a,b' must be .* without commas"),
+    ],
+)
+def test_a_bad_assist_or_tag_is_refused_naming_file_and_key(tmp_path, edit, message):
+    path = write_episode(tmp_path / "bad.h5", _meta(), _arrays(16, 6))
+    with h5py.File(path, "a") as f:
+        edit(f)
+    with pytest.raises(EpisodeError, match=rf"bad\.h5.*{message}"):
+        read_episode(path)
+
+
+def test_a_frame_with_an_unknown_mode_is_refused():
+    with pytest.raises(EpisodeError, match=r"assist mode 'Telepathy' is not one of"):
+        make_frame(Measurement(_state(0)), q_cmd=np.zeros(16), q_sent=np.zeros(16), wrist_target=None,
+                   assist=("Telepathy", ""))  # fmt: skip

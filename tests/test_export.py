@@ -74,8 +74,12 @@ def _source(folder: Path, episodes: int, T: int, hand: str = "leap", seed: int =
             seed=seed + i,
             assist_mode=("Retargeting", "CRP w/ current")[i % 2],
             metrics={"success": i % 3 != 0},
+            tags=("slip",) if i == 0 else (),
+            note="switched to the guard" if i == 0 else "",
         )
         arrays = _arrays(rng, len(spec.joint_names), T + i, **kw)
+        if i == 0:  # a mid-take switch, stored per frame
+            arrays["assist"] = [("Retargeting", "")] * 5 + [("Current guard", "")] * (T - 5)
         paths.append(write_episode(folder / f"{hand}_{seed + i:04d}.h5", meta, arrays))
     return paths
 
@@ -175,7 +179,13 @@ def test_export_matches_the_documented_layout_frame_by_frame(tmp_path):
         assert ep["cat_studio/source"] == path.name and ep["cat_studio/success"] == (
             ep["episode_index"] % 3 != 0
         )
-        assert ep["cat_studio/assist_mode"] == ("Retargeting", "CRP w/ current")[ep["episode_index"] % 2]
+        mode = ("Retargeting", "CRP w/ current")[ep["episode_index"] % 2]
+        assert ep["cat_studio/assist_mode"] == mode
+        first = ep["episode_index"] == 0  # the per-frame mode as runs, the tags and the note
+        runs = [[0, 5, "Retargeting", ""], [5, T, "Current guard", ""]] if first else [[0, T, mode, ""]]
+        assert json.loads(ep["cat_studio/assist_segments"]) == runs
+        assert json.loads(ep["cat_studio/tags"]) == (["slip"] if first else [])
+        assert ep["cat_studio/note"] == ("switched to the guard" if first else "")
         got = _read_frames(out, info, ep)
         for key, want in _expected(src, "float32", include_sim=True).items():
             assert got[key].dtype == want.dtype and np.array_equal(got[key].reshape(want.shape), want), key

@@ -239,7 +239,8 @@ def test_ctrl_c_while_recording_keeps_the_take_and_start_up_offers_the_unfinishe
     (kept,) = out.glob("grasp_*.h5")
     assert f"the take in progress was kept (unmarked): {kept}" in rest
     ep = read_episode(kept)
-    assert ep.meta.success is None and ep.n_frames >= 10
+    # unmarked by the operator: the success is the sim scene's verdict, and says so
+    assert ep.meta.metrics["success_source"] == "sim" and ep.n_frames >= 10
     assert kept.with_suffix(".rrd").exists()
     assert sorted(p.name for p in out.glob("*.partial")) == ["crashed.h5.partial", "crashed.rrd.partial"]
 
@@ -294,3 +295,91 @@ def test_a_take_rrd_is_locked_while_written_and_goes_on_discard_even_when_its_si
     finally:
         monkeypatch.undo()
         tel.close()
+
+
+def test_a_mid_take_mode_switch_is_stored_per_frame_and_inspect_shows_it(tmp_path):
+    """Before, a take stored only the mode at Record: a switch to Current guard mid-take was lost
+    (the file said "Retargeting" throughout)."""
+    from app.inspect_cmd import _text, summarise
+    from crp.episode import CURRENT_GUARD
+
+    studio = Studio(Config(task="grasp", object="foam_cup", rerun="off", episode_rrd=False, out=tmp_path))
+    try:
+        loop = studio.loop
+        studio.session.start()
+        loop.run_for(10)
+        loop.set_mode(CURRENT_GUARD)
+        loop.run_for(10)
+        studio.session.stop()
+        path = studio.session.finish(keep=True, tags="slip, retry,  slip ", note="cup slid\nat lift")
+        studio.session.wait()
+    finally:
+        studio.close()
+    ep = read_episode(path)
+    # frame k carries tick k+1's command (the first tick only measures): ticks 1..9 ran Retargeting
+    modes = ep.mode_per_frame()
+    assert modes == [RETARGETING] * 9 + [CURRENT_GUARD] * 10
+    assert [(g.start, g.mode, g.checkpoint) for g in ep.assist_segments()] == [
+        (0, RETARGETING, ""),
+        (9, CURRENT_GUARD, ""),
+    ]
+    assert ep.meta.assist_mode == RETARGETING  # the attribute keeps the mode at Record
+    with h5py.File(path, "r") as f:  # tags and note as stored, read without our reader
+        assert f.attrs["tags"] == '["slip", "retry"]' and f.attrs["note"] == "cup slid\nat lift"
+        assert f["assist"].shape == (19,)
+    s = summarise(tmp_path)
+    assert s["tags"] == {"slip": 1, "retry": 1}
+    (take,) = s["takes"]
+    assert [m[2] for m in take["modes"]] == [RETARGETING, CURRENT_GUARD] and take["modes"][1][0] == 9
+    text = _text(s)
+    assert f"(frame 9): {CURRENT_GUARD}" in text and "tags: slip, retry" in text
+    assert "note: cup slid at lift" in text
+
+
+def test_a_studio_sim_take_has_the_scenes_metrics_and_says_they_are_ground_truth(studio_take):
+    take, _ = studio_take
+    m = read_episode(take).meta.metrics
+    # the grasp scene's own metrics, as a collected episode has them (before: {} and "success n/a")
+    for key in ("lift_height_m", "held_s", "deformed", "peak_force_n"):
+        assert key in m and key in m["sim_ground_truth"]
+    # marked a success by the operator: that is `success`; the scene's verdict is kept apart
+    assert m["success"] is True and m["success_source"] == "operator"
+    assert m["sim_success"] is False and "sim_success" in m["sim_ground_truth"]
+    assert m["frames"] == 39 and m["duration_s"] == pytest.approx(39 / 30)
+    assert m["mode_share"] == {RETARGETING: 1.0} and m["mode_switches"] == 0
+    assert m["peak_current"] > 0 and m["current_unit"] == "mA"
+
+
+def test_a_real_hand_take_has_the_metrics_that_need_no_ground_truth(tmp_path):
+    spec = get_hand("leap")
+    studio = Studio(Config(backend="leap", rerun="off", episode_rrd=False, out=tmp_path), hand=RealHand(spec))
+    try:
+        studio.session.start()
+        studio.loop.run_for(7)
+        studio.session.stop()
+        path = studio.session.finish(keep=True)  # unmarked
+        studio.session.wait()
+    finally:
+        studio.close()
+    m = read_episode(path).meta.metrics
+    assert "success" not in m and "sim_ground_truth" not in m
+    assert m["frames"] == 6 and m["mode_share"] == {RETARGETING: 1.0}
+    assert m["peak_current"] == 5.0 and m["peak_current_joint"] == spec.joint_names[0]
+
+
+def test_bad_tags_leave_the_take_stopped_to_be_kept_once_fixed(tmp_path):
+    from crp.errors import EpisodeError
+
+    studio = Studio(Config(task="grasp", rerun="off", episode_rrd=False, out=tmp_path))
+    try:
+        studio.session.start()
+        studio.loop.run_for(4)
+        studio.session.stop()
+        with pytest.raises(EpisodeError, match=r"tag 'x{65}' must be a non-empty text of at most 64"):
+            studio.session.finish(keep=True, tags="ok, " + "x" * 65)
+        path = studio.session.finish(keep=True, tags="ok")  # nothing recorded was lost
+        studio.session.wait()
+    finally:
+        studio.close()
+    ep = read_episode(path)
+    assert ep.meta.tags == ("ok",) and ep.n_frames == 3
