@@ -20,6 +20,16 @@ control thread. A recorded episode's own `.rrd` gets exactly the ticks that
 went into its HDF5 file: the recording session hands those records over with
 `submit_episode(record)` between `begin_episode` and `end_episode`.
 
+Why an episode's records wait in the worker: one `send_columns` call is one Rerun chunk per
+entity, and the worker wakes for whatever has arrived, mostly a single tick at 30 Hz. Sent
+like that, a take's .rrd held a chunk per entity per tick (~95 entities: ~1 MB per s of take,
+about 50x its HDF5 file). The worker therefore keeps an episode's records and sends them
+`episode_batch` ticks at a time (and at flush and at the end of the take): the file holds a
+few chunks per entity (benchmarks/bench_recorder.py measures its bytes per second). The
+live recording keeps its small batches, so the viewer stays current. The price: after a
+crash, the `.rrd.partial` lacks up to the last `episode_batch` ticks (the HDF5 file, which
+flushes every 0.5 s, is the take's record).
+
 An episode's `.rrd` is written as `<name>.rrd.partial` beside the take's `<name>.h5.partial`
 (`episode_rrd_paths`) and follows it: renamed to `<name>.rrd` when the take is kept, deleted
 when it is discarded, left as a partial when the take was lost or the studio crashed, for
@@ -65,7 +75,8 @@ class TelemetryConfig:
     web_port / grpc_port: serve-mode ports, both bound to 127.0.0.1 (web_port 0: a free one).
     queue_size: records buffered before dropping. batch_s: s between batches. smooth_k: window
     of the smoothed current. server_memory_limit: what the serve-mode gRPC server keeps for
-    viewers that connect later (oldest dropped beyond it), so a long session stays bounded."""
+    viewers that connect later (oldest dropped beyond it), so a long session stays bounded.
+    episode_batch: ticks an episode's .rrd gets per send (one chunk per entity; module docstring)."""
 
     mode: RerunMode = "serve"
     path: Path | None = None
@@ -75,6 +86,7 @@ class TelemetryConfig:
     batch_s: float = 0.1
     smooth_k: int = 5
     server_memory_limit: str = "256MiB"
+    episode_batch: int = 300  # 10 s at 30 Hz
 
 
 def blueprint(spec: HandSpec):
@@ -165,8 +177,11 @@ class Telemetry:
         self._episode_open = False
         self._stop = threading.Event()
         self._episode: _Sink | None = None
+        self._episode_pending: list = []  # the open episode's records not yet sent (worker only)
         self._main: _Sink | None = None
         self._viewer = None  # app.rerun_web.WebViewer in serve mode
+        if cfg.episode_batch < 1:
+            raise TelemetryError(f"episode_batch must be at least 1 tick, got {cfg.episode_batch}")
         if cfg.mode not in ("serve", "spawn", "save", "off"):
             raise TelemetryError(f"unknown --rerun mode {cfg.mode!r}; choose serve, spawn, save or off")
         if cfg.mode != "off":
@@ -334,23 +349,32 @@ class Telemetry:
             self._send_batches(batches)
 
     def _send_batches(self, batches: dict[str, list]) -> None:
-        for kind, sink in (("data", self._main), ("episode", self._episode)):
-            batch = batches[kind]
-            if not batch:
-                continue
-            batches[kind] = []
-            if sink is None:  # e.g. episode records that arrived after the episode ended
-                continue
-            try:
-                self._send(batch, sink)
-            except Exception as exc:  # count the loss; the loop never sees it
-                self.dropped += len(batch)
-                print(f"[telemetry] send failed: {type(exc).__name__}: {exc}")
+        if self._episode is not None:  # an episode's records wait for a full batch (module docstring)
+            self._episode_pending += batches["episode"]
+        batches["episode"] = []  # records that arrived after the episode ended go nowhere
+        if len(self._episode_pending) >= self.cfg.episode_batch:
+            self._send_episode_pending()
+        batch, batches["data"] = batches["data"], []
+        if batch and self._main is not None:
+            self._send_counted(batch, self._main)
+
+    def _send_episode_pending(self) -> None:
+        batch, self._episode_pending = self._episode_pending, []
+        if batch and self._episode is not None:
+            self._send_counted(batch, self._episode)
+
+    def _send_counted(self, batch: list, sink: _Sink) -> None:
+        try:
+            self._send(batch, sink)
+        except Exception as exc:  # count the loss; the loop never sees it
+            self.dropped += len(batch)
+            print(f"[telemetry] send failed: {type(exc).__name__}: {exc}")
 
     def _handle(self, kind: str, arg) -> None:
         import rerun as rr
 
         if kind == "event":
+            self._send_episode_pending()  # an event follows the ticks before it
             for s in self._sinks():
                 s.rec.log("events", rr.TextLog(arg, level="INFO"))
         elif kind == "begin":
@@ -371,6 +395,7 @@ class Telemetry:
         elif kind == "end":
             self._close_episode(*arg)
         elif kind == "flush":
+            self._send_episode_pending()
             for s in self._sinks():
                 s.rec.flush()
             arg.set()
@@ -378,6 +403,9 @@ class Telemetry:
     def _close_episode(self, keep: bool, final: Path | None) -> None:
         """keep: move to `final` (None: stay where it is, a partial); else delete. Even when
         flushing failed (a full disk): a discarded file must go, freeing the space."""
+        if keep:
+            self._send_episode_pending()
+        self._episode_pending = []
         ep, self._episode = self._episode, None
         if ep is None:
             return

@@ -27,6 +27,16 @@ Figures:
   recorder_stop_to_file_ms                stop until the renamed file is on disk (wait())
   recorder_frames_per_s                   sustained: frames queued as fast as possible until on disk
   recorder_bench_load_avg_1min            the machine's load while measuring (context for the maxima)
+  recorder_rrd_bytes_per_s                a take's .rrd (app.telemetry's episode sink): bytes per s of
+                                          take, LEAP in a sim scene (forces, one object, 6 timing
+                                          stages), RRD_SECONDS s fed in real time at 30 Hz as the
+                                          studio's loop does (the chunking depends on that pacing)
+  recorder_rrd_chunks                     chunks in that file (Rerun's RrdReader); ..._entities: entity
+                                          paths (one chunk each would be the least)
+  recorder_h5_bytes_per_s                 the same take's HDF5 file, for comparison
+
+`python benchmarks/bench_recorder.py --rrd` runs only the .rrd take (also against an older
+checkout: PYTHONPATH=that checkout).
 """
 
 from __future__ import annotations
@@ -173,6 +183,61 @@ def _sustained(out: Path, meta: EpisodeMeta, frames: list[Frame]) -> float:
     return len(frames) / elapsed
 
 
+RRD_SECONDS = 20.0
+
+
+def _tick_record(spec, tick: int, rng):
+    from app.loop import TickRecord
+    from hands.base import HandState
+
+    n = spec.n_joints
+    q = rng.normal(size=n)
+    stages = ("input", "policy", "physics", "telemetry", "recording", "ui")
+    return TickRecord(
+        tick=tick,
+        wall=tick / HZ,
+        state=HandState(tick / HZ, q, rng.normal(size=n), 100 * rng.normal(size=n)),
+        q_cmd=q,
+        intent=np.zeros(n),
+        q_ref=q,
+        q_mode=q,
+        mode="Retargeting",
+        held="",
+        wrist_pos=None,
+        wrist_quat=None,
+        forces=np.abs(rng.normal(size=len(spec.fingers))),
+        timings={s: float(rng.uniform()) for s in stages},
+        events=("recording started",) if tick == 0 else (),
+        objects={"foam_cup": {"force_n": float(rng.uniform()), "set_mm": 0.0, "deformed": False}},
+    )
+
+
+def rrd_take(out: Path, seconds: float = RRD_SECONDS) -> dict:
+    """A take's .rrd, written as the studio writes it: bytes per s, chunks, entities."""
+    from app.telemetry import Telemetry, TelemetryConfig, rrd_chunks
+
+    spec = get_hand("leap")
+    rng = np.random.default_rng(0)
+    tel = Telemetry(spec, TelemetryConfig(mode="off"))
+    partial, final = out / "take.rrd.partial", out / "take.rrd"
+    tel.begin_episode(partial)
+    n = int(seconds * HZ)
+    t_next = time.perf_counter()
+    for tick in range(n):
+        tel.submit_episode(_tick_record(spec, tick, rng))
+        t_next += 1.0 / HZ
+        _pace(t_next)
+    tel.end_episode(True, final)
+    tel.close()
+    chunks = rrd_chunks(final)
+    return {
+        "recorder_rrd_bytes_per_s": round(final.stat().st_size / (n / HZ)),
+        "recorder_rrd_chunks": sum(len(c) for c in chunks.values()),
+        "recorder_rrd_entities": len(chunks),
+        "recorder_rrd_take_s": n / HZ,
+    }
+
+
 def run() -> dict:
     spec = get_hand("leap")
     n = len(spec.joint_names)
@@ -183,6 +248,9 @@ def run() -> dict:
         figures["recorder_add_frame_baseline_max_ms"] = round(_baseline_max_ms(frames), 4)
         reps = _frames(SUSTAINED_FRAMES, n, seed=1)
         figures["recorder_frames_per_s"] = round(_sustained(Path(tmp), meta, reps))
+        h5 = Path(tmp) / "paced.h5"  # the paced 60 s episode
+        figures["recorder_h5_bytes_per_s"] = round(h5.stat().st_size / SECONDS)
+        figures.update(rrd_take(Path(tmp)))
     figures["recorder_time_compression"] = COMPRESSION
     figures["recorder_episode_frames"] = len(frames)
     figures["recorder_bench_load_avg_1min"] = round(os.getloadavg()[0], 2)
@@ -190,5 +258,12 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    for k, v in run().items():
+    import sys
+
+    if "--rrd" in sys.argv[1:]:
+        with tempfile.TemporaryDirectory(prefix="bench_rrd_") as tmp:
+            figures = rrd_take(Path(tmp))
+    else:
+        figures = run()
+    for k, v in figures.items():
         print(f"{k} = {v}")

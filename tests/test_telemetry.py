@@ -151,3 +151,42 @@ def test_a_stalled_viewer_never_holds_the_loop_and_the_newest_records_get_throug
     assert 599 in seen  # drop-oldest: the newest tick got through
     assert len(seen) == 600 - tel.dropped and len(set(seen)) == len(seen)
     assert seen == sorted(seen)  # what arrives keeps its order
+
+
+def _paced_take(tmp_path, name: str, episode_batch: int, ticks: int = 60):
+    """A take's .rrd fed one tick at a time, as the studio's loop feeds it (the worker wakes per tick)."""
+    import time
+
+    spec = get_hand("leap")
+    tel = Telemetry(spec, TelemetryConfig(mode="off", episode_batch=episode_batch))
+    tel.begin_episode(tmp_path / f"{name}.rrd.partial")
+    for t in range(ticks):
+        tel.submit_episode(record(spec, t, events=("mode: Retargeting -> Current guard",) if t == 30 else ()))
+        time.sleep(0.02)
+    tel.end_episode(keep=True, final=tmp_path / f"{name}.rrd")
+    tel.close()
+    assert tel.dropped == 0
+    return tmp_path / f"{name}.rrd"
+
+
+def test_a_takes_rrd_is_sent_in_batches_and_keeps_every_entity_and_value(tmp_path):
+    """Before, every tick was its own chunk per entity (~50x the take's HDF5 file); now a take's
+    records are sent episode_batch at a time: a few chunks per entity, the same paths and values."""
+    per_tick = _paced_take(tmp_path, "per_tick", episode_batch=1)
+    batched = _paced_take(tmp_path, "batched", episode_batch=25)
+    a, b = rrd_chunks(per_tick), rrd_chunks(batched)
+    assert set(a) == set(b) and "/events" in b and "/timing/physics" in b
+    spec = get_hand("leap")
+    for j, (finger, joint) in enumerate(joint_paths(spec)):
+        path = f"/hand/{finger}/current/{joint}/raw"
+        np.testing.assert_allclose(scalar_values(b[path]), j + np.arange(60))
+        assert len(b[path]) <= 3  # 60 ticks in batches of at least 25
+    np.testing.assert_allclose(scalar_values(b["/sim_ground_truth/foam_cup/set_mm"]), 0.1 * np.arange(60))
+    assert sum(map(len, b.values())) * 5 < sum(map(len, a.values()))
+    sizes = batched.stat().st_size, per_tick.stat().st_size
+    assert sizes[0] * 4 < sizes[1], sizes
+
+
+def test_episode_batch_must_be_positive():
+    with pytest.raises(TelemetryError, match="episode_batch must be at least 1 tick, got 0"):
+        Telemetry(get_hand("leap"), TelemetryConfig(mode="off", episode_batch=0))
