@@ -23,7 +23,7 @@ import sys
 
 # name -> (module, one-line description)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "studio": ("app.studio", "open the browser teleoperation studio"),
+    "studio": ("app.studio", "serve the browser teleoperation studio (prints the URL to open)"),
     "calibrate": ("eval.calibrate", "current+position -> fingertip force regression (paper Fig. 3)"),
     "collect": ("eval.collect", "record scripted demonstrations in sim to HDF5"),
     "inspect": ("app.inspect_cmd", "validate and summarise a folder of episodes"),

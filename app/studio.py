@@ -24,9 +24,10 @@ import threading
 import webbrowser
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
+import tyro
 
 from app.loop import ControlLoop, LoopConfig
 from app.security import (
@@ -45,6 +46,7 @@ from app.ui import SnapshotSink, StudioUI, UIContext
 from app.ui_record import RecordingSession
 from hands.errors import CatStudioError
 from hands.spec import HandSpec, get_hand
+from scenes import OBJECT_HELP, TASK_HELP
 from teleop.assist import CRP_CURRENT, CRP_NO_CURRENT
 
 CHECKPOINT_DIR = Path(__file__).resolve().parents[1] / "crp" / "checkpoints"
@@ -60,10 +62,8 @@ class Config:
 
     hand: Literal["leap", "dex3"] = "leap"
     """which hand"""
-    task: str = "grasp"
-    """sim task scene (scenes.SCENES)"""
-    object: str | None = None
-    """object of the task, where the task takes one (None: the task's default, foam_cup for grasp)"""
+    task: Annotated[str, tyro.conf.arg(help=TASK_HELP)] = "grasp"
+    object: Annotated[str | None, tyro.conf.arg(help=OBJECT_HELP)] = None
     backend: Literal["sim", "leap", "dex3"] = "sim"
     """sim, or a real hand"""
     port: str = "/dev/ttyUSB0"
@@ -459,6 +459,31 @@ def can_open_browser() -> bool:
     )
 
 
+def ready_lines(studio: Studio, cfg: Config, opened: bool) -> list[str]:
+    """What the studio prints once it serves: where to point a browser, what else listens, how to stop."""
+    lines = [
+        f"CAT Studio ({studio.spec.display_name}, backend {cfg.backend}, {cfg.hz:g} Hz) is serving.",
+        "Open this URL in a browser" + (" (opening it now):" if opened else ":"),
+        "",
+        f"    {studio.url}",
+        "",
+    ]
+    if studio.token is not None:
+        lines.append(
+            "  (the token in that URL is the key to the hand: share it only with whoever may drive it)"
+        )
+    tel = studio.telemetry
+    if tel is not None and tel.url:
+        lines.append(
+            f"Rerun web viewer on 127.0.0.1:{tel.viewer_port}, fed by Rerun's gRPC server on "
+            f"127.0.0.1:{cfg.rerun_grpc_port}: {tel.url}"
+        )
+    if studio.keypoint_url is not None:
+        lines.append(f"keypoint stream: {studio.keypoint_url} (see docs/keypoints.md)")
+    lines.append("Ctrl-C stops the studio (a take being recorded is kept).")
+    return lines
+
+
 def main(cfg: Config) -> int:
     if not is_loopback(cfg.host) and cfg.allow_remote:
         who = "anyone who reaches it" + (" and has the token" if cfg.token else "")
@@ -492,15 +517,9 @@ def main(cfg: Config) -> int:
     done = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: done.set())
     signal.signal(signal.SIGTERM, lambda *_: done.set())
-    print(f"CAT Studio ({studio.spec.display_name}, backend {cfg.backend}, {cfg.hz:g} Hz); open:")
-    print(f"    {studio.url}")
-    if studio.token is not None:
-        print("  (the token in that URL is the key to the hand: share it only with whoever may drive it)")
-    if studio.telemetry is not None and studio.telemetry.url:
-        print(f"Rerun viewer (127.0.0.1 only): {studio.telemetry.url}")
-    if studio.keypoint_url is not None:
-        print(f"keypoint stream: {studio.keypoint_url} (see docs/keypoints.md)")
-    if cfg.open_browser and can_open_browser():
+    opened = cfg.open_browser and can_open_browser()
+    print("\n".join(ready_lines(studio, cfg, opened)), flush=True)
+    if opened:
         webbrowser.open(studio.url)
     try:
         while not done.wait(0.5):

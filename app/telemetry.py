@@ -213,7 +213,7 @@ class Telemetry:
             rec.set_sinks(rr.FileSink(str(path)), default_blueprint=bp)
         elif self.cfg.mode == "spawn":
             try:
-                rec.spawn(default_blueprint=bp)
+                rec.spawn(port=self.cfg.grpc_port, default_blueprint=bp)  # --rerun-grpc-port
             except Exception as exc:
                 raise TelemetryError(f"could not spawn the Rerun viewer: {exc}") from exc
         else:  # serve: gRPC and the web viewer on 127.0.0.1 only (app/rerun_web.py: why a process)

@@ -18,20 +18,23 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from eval.datasets import PRESETS, Job, demo_jobs, make_jobs
 from hands.errors import CatStudioError
+from scenes import OBJECT_HELP, TASK_HELP
 
 
 @dataclass(frozen=True)
 class Config:
     """Record scripted demonstrations in sim to HDF5 episode files."""
 
-    task: str | None = None  # scene name (scenes.SCENES); not needed with --preset
+    task: Annotated[str | None, tyro.conf.arg(help=TASK_HELP + "; not needed with --preset")] = None
     episodes: int = 10  # number of demos for --task
     out: Path = Path("recordings/sim")  # output folder
-    object: str | None = None  # object for scenes that take one (e.g. grasp)
+    object: Annotated[str | None, tyro.conf.arg(help=OBJECT_HELP)] = None
     preset: Literal["paper", "bottle", "card"] | None = None  # a paper dataset composition
     workers: int = 1  # worker processes (1: run in this process)
     seed: int = 0  # first seed; job i uses seed + i

@@ -22,6 +22,17 @@ SCENES: dict[str, str] = {
 }
 
 
+def _object_names() -> str:
+    from scenes.objects import OBJECTS
+
+    return ", ".join(OBJECTS)
+
+
+# what the commands' --help says --task and --object accept (their validate() checks the same tables)
+TASK_HELP = "sim task scene, one of: " + ", ".join(SCENES)
+OBJECT_HELP = f"object of a task that takes one (grasp), one of: {_object_names()} (default: foam_cup)"
+
+
 class UnknownSceneError(CatStudioError, KeyError):
     def __str__(self) -> str:
         return str(self.args[0])

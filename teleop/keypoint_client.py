@@ -333,17 +333,41 @@ def _source(cfg: Config) -> tuple[Iterator[KeypointMessage], bool]:
     return messages, False  # the camera sets the pace
 
 
+def describe(cfg: Config) -> str:
+    """What `main` streams, in words: the source, its rate and for how long."""
+    until = f"for {cfg.duration_s:g} s" if cfg.duration_s > 0 else "until Ctrl-C"
+    if cfg.synthetic:
+        what = (
+            f"a synthetic {cfg.handedness} hand opening and closing every {cfg.period_s:g} s, "
+            f"{cfg.rate_hz:g} messages/s, {until}"
+        )
+    elif cfg.file is not None:
+        once = (
+            "looped " + until if cfg.loop else ("once" if cfg.duration_s <= 0 else f"once, at most {until}")
+        )
+        what = f"the keypoint sequence {cfg.file}, at its own timing, {once}"
+    else:
+        what = f"the hand MediaPipe tracks in webcam {cfg.camera}, as fast as it delivers, {until}"
+    return f"21 hand keypoints per message (MediaPipe world frame, m) from {what}"
+
+
 def main(cfg: Config) -> int:
+    """Exit status: 0 when everything was sent (or Ctrl-C stopped it), 1 when the server rejected
+    messages, 2 when the client could not run or connect."""
     sent: list[KeypointMessage] = []
     stats = None
     try:
         messages, paced = _source(cfg)
+        print(f"keypoints: streaming {describe(cfg)} to {redact(cfg.url)}", flush=True)
         stats = stream(cfg.url, messages, paced=paced, sent_log=sent, token=cfg.token)
     except KeypointClientError as exc:
         print(f"keypoints: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("keypoints: stopped", file=sys.stderr)
+    except KeyboardInterrupt:  # the studio holds the hand once the stream goes quiet
+        print(
+            f"keypoints: stopped by Ctrl-C after sending {len(sent)} messages to {redact(cfg.url)}",
+            flush=True,
+        )
     finally:
         if cfg.save is not None and sent:
             save_sequence(cfg.save, sent)

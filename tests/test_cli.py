@@ -124,3 +124,45 @@ def test_a_busy_http_port_is_an_error_and_port_zero_is_not(capsys):
         with pytest.raises(ConfigError, match=rf"--http-port {port}: port {port} on 127.0.0.1 is in use"):
             Config(http_port=port, rerun="off").validate()
         Config(http_port=0, rerun="off").validate()  # any free port: nothing to check
+
+
+@pytest.mark.parametrize("command", ["studio", "collect"])
+def test_help_lists_the_valid_tasks_and_objects(command, capsys):
+    from scenes import SCENES
+    from scenes.objects import OBJECTS
+
+    assert cli.main([command, "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())  # tyro wraps in a box
+    assert "sim task scene, one of: " + ", ".join(SCENES) in text
+    assert "one of: " + ", ".join(OBJECTS) in text
+
+
+def test_the_studio_says_it_serves_and_prints_its_url_and_the_rerun_ports():
+    from types import SimpleNamespace
+
+    from app.studio import Config, ready_lines
+
+    tel = SimpleNamespace(url="http://127.0.0.1:9090/?url=rerun%2Bhttp", viewer_port=9090)
+    studio = SimpleNamespace(
+        spec=SimpleNamespace(display_name="LEAP Hand"),
+        url="http://127.0.0.1:8080/?token=abc",
+        token="abc",
+        telemetry=tel,
+        keypoint_url=None,
+    )
+    lines = ready_lines(studio, Config(), opened=False)
+    assert lines[0] == "CAT Studio (LEAP Hand, backend sim, 30 Hz) is serving."
+    assert lines[1] == "Open this URL in a browser:" and "    http://127.0.0.1:8080/?token=abc" in lines
+    rerun = next(x for x in lines if x.startswith("Rerun web viewer"))
+    assert "127.0.0.1:9090" in rerun and "gRPC server on 127.0.0.1:9876" in rerun and tel.url in rerun
+    assert lines[-1].startswith("Ctrl-C stops the studio")
+    assert ready_lines(studio, Config(), opened=True)[1] == "Open this URL in a browser (opening it now):"
+
+
+def test_pyproject_uses_the_spdx_license_string_and_a_setuptools_that_reads_it():
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    from pathlib import Path
+
+    data = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    assert data["project"]["license"] == "MIT"  # the table form ({text = ...}) is deprecated
+    assert "setuptools>=77" in data["build-system"]["requires"]  # the first that takes the string

@@ -302,3 +302,31 @@ def test_studio_follows_the_stream_and_holds_when_it_goes_quiet(tmp_path):
         assert any("holding target" in w for w in studio.loop.warnings)
     finally:
         studio.close()
+
+
+def test_the_client_says_what_it_streams_and_stops_cleanly_on_ctrl_c(server):
+    """SIGINT while streaming: exit status 0, no traceback, one line saying how much was sent."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    before = server.stats().received
+    args = [sys.executable, "-m", "app.cli", "keypoints", "--synthetic", "--url", server.url]
+    proc = subprocess.Popen(args, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stdout.readline()
+        assert first.startswith("keypoints: streaming 21 hand keypoints per message"), first
+        assert "a synthetic right hand opening and closing every 4 s, 30 messages/s, until Ctrl-C" in first
+        assert TOKEN not in first and "token=..." in first  # the key to the hand is not printed
+        assert eventually(lambda: server.stats().received >= before + 5, timeout=30)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err, err
+    (line,) = [x for x in out.splitlines() if x.startswith("keypoints: stopped by Ctrl-C")]
+    sent = int(line.split("after sending ")[1].split()[0])
+    assert sent >= 5 and line.endswith("token=...")
