@@ -330,3 +330,30 @@ def test_start_refuses_a_meta_the_writer_would_refuse(tmp_path):
         with pytest.raises(RecorderError, match="assist_mode 'retarget' is not one of"):
             rec.start(_meta(assist_mode="retarget"))
         assert not rec.recording and list(tmp_path.iterdir()) == []
+
+
+def test_a_partial_keeps_the_modes_switched_in_it_and_recover_reads_them(tmp_path):
+    """The assist_table attribute is rewritten before the flush of the batch that brings a new
+    (mode, checkpoint): a take left as a partial reads back with every switch in it."""
+    import dataclasses
+    import warnings
+
+    modes = [("Retargeting", "")] * 4 + [("CRP w/ current", "a.pt")] * 3 + [("CRP w/ current", "b.pt")] * 2
+    rec = Recorder(tmp_path, flush_interval=0.05)
+    rec.start(_meta(tags=("crash",)), name="crashed")
+    for i, mode in enumerate(modes):
+        rec.add_frame(dataclasses.replace(_frame(i), assist=mode))
+        if i in (3, 6):
+            rec.wait(10)  # one batch per mode run
+    rec.wait(10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "left as a partial file": what we want here
+        rec.close()
+    (out,) = recover(tmp_path)
+    ep = read_episode(out)
+    assert [(g.start, g.mode, g.checkpoint) for g in ep.assist_segments()] == [
+        (0, "Retargeting", ""),
+        (4, "CRP w/ current", "a.pt"),
+        (7, "CRP w/ current", "b.pt"),
+    ]
+    assert ep.meta.recovered and ep.meta.tags == ("crash",)

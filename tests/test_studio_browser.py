@@ -262,6 +262,13 @@ def test_record_keep_writes_a_valid_episode(page, studio):
     frames = studio.session.frames
     assert frames >= 10
     choose(page, "Outcome", "success")
+    tags = row(page, "Tags").locator("input")  # the operator's tags and note, stored at Keep
+    tags.fill("slip, retry")
+    tags.press("Tab")
+    note = row(page, "Note").locator("textarea")
+    note.fill("the cup slid at the lift")
+    note.press("Tab")
+    wait_until(lambda: studio.ui.note.value == "the cup slid at the lift", what="the note synced")
     time.sleep(0.3)
     page.get_by_role("button", name="Keep", exact=True).click()
     wait_until(lambda: studio.session.kept, what="kept")
@@ -269,6 +276,8 @@ def test_record_keep_writes_a_valid_episode(page, studio):
     ep = read_episode(studio.session.kept[-1], hand="leap")
     assert ep.n_frames == frames
     assert ep.meta.success is True and ep.meta.assist_mode == RETARGETING
+    assert ep.meta.tags == ("slip", "retry") and ep.meta.note == "the cup slid at the lift"
+    assert ep.meta.metrics["success_source"] == "operator" and "sim_success" in ep.meta.metrics
     assert np.all(np.diff(ep.time) > 0)
     np.testing.assert_allclose(ep.action[-1], studio.loop.q_cmd, atol=1e-9)
     rrd = studio.session.kept[-1].with_suffix(".rrd")
