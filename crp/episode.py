@@ -24,6 +24,13 @@ hand alone has none); where it was not measured it is not written, and the root 
 `absent_channels` lists it. Nothing is ever filled in for it. An optional one (the goal) exists
 only for tasks that have it.
 
+The assist mode per frame: `/assist` (T,) holds each frame's row of the root attribute
+`assist_table` ([mode, checkpoint] pairs in order of first use), so a mode or checkpoint switched
+mid-take is kept (`Episode.assist_segments`); the attribute is rewritten before the flush of the
+batch that brings a new pair. The root attributes `tags` and `note` hold the operator's words.
+All three came after schema 2 was set and are optional: a file without them reads as one run of
+its `assist_mode` and `checkpoint`, no tags and no note.
+
 Older files, all still read: schema 1 had no `absent_channels` (every channel but the goal was
 written; a real hand's studio take of schema 1 holds zeros and an identity quaternion for the
 wrist, which cannot be told from data: such takes have task ""), its studio takes named the
@@ -475,6 +482,10 @@ class EpisodeWriter:
             raise EpisodeError(
                 f"{self.path}: first batch lacks datasets {missing} (a channel that was not measured "
                 "must be listed in the episode's absent_channels)"
+            )
+        if self.meta.assist_table and ASSIST_KEY not in batch:
+            raise EpisodeError(
+                f"{self.path}: the meta has an assist_table but the first batch lacks {ASSIST_KEY!r}"
             )
         listed = sorted(absent & set(batch))
         if listed:
