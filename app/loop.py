@@ -127,6 +127,8 @@ class LoopStats:
     stream_dropped: int = 0
     stream_latency_ms: float | None = None
     stream_latency_p99_ms: float | None = None
+    # the last LATENCY_WINDOW of each input's arrival -> command sent, ms ("ui": sliders, drags;
+    # "stream": keypoints); read them with `ControlLoop.latency_samples()`
 
 
 class ControlLoop:
@@ -163,6 +165,9 @@ class ControlLoop:
         self._last_stream_arrival: float | None = None  # loop clock, s: the commanded sample's
         self._latency_stamp: float | None = None  # arrival of a sample not yet sent
         self._latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
+        self._ui_latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
+        self._lat_lock = threading.Lock()  # the latency windows are copied from the UI thread
+        self._ui_stamp: float | None = None  # arrival of a UI command not yet sent
         self._stream_holding = False
         # the model-free modes are always there; the CRP modes come with a checkpoint (set_assist)
         self._assists: dict[str, Assist] = {
@@ -192,8 +197,11 @@ class ControlLoop:
         self._link = LinkWatch(hand, cfg.link_window_s, cfg.link_repeat_s)
 
     # --- operator side (any thread): only record the wish ------------------------------
-    def set_command(self, q_cmd, source: str = "ui") -> None:
-        """Record the operator's joint command (n,) rad; the loop uses the latest one."""
+    def set_command(self, q_cmd, source: str = "ui", arrival: float | None = None) -> None:
+        """Record the operator's joint command (n,) rad; the loop uses the latest one.
+
+        arrival: s on the loop's clock when the input behind it arrived (a slider's message; None:
+        now); a "ui" command's arrival -> the end of the tick that sends it is its latency."""
         q = np.asarray(q_cmd, dtype=np.float64)
         if q.shape != (self.spec.n_joints,):
             raise LoopError(f"command has shape {q.shape}, expected ({self.spec.n_joints},)")
@@ -203,6 +211,8 @@ class ControlLoop:
         with self._lock:
             self._q_cmd = self.spec.clip(q)
             self._q_cmd_source = source
+            if source == "ui":
+                self._ui_stamp = self.clock() if arrival is None else float(arrival)
 
     def set_wrist(self, pos, quat_wxyz) -> None:
         """Record the wrist target: pos (3,) m, quat (4,) wxyz, world frame."""
@@ -482,6 +492,7 @@ class ControlLoop:
             q_cmd = self._q_cmd.copy()
             source = self._q_cmd_source
             wrist = self._wrist
+            ui_stamp, self._ui_stamp = self._ui_stamp, None
         held = ""
         stale = (
             source == "stream"
@@ -522,6 +533,9 @@ class ControlLoop:
                 if source == "stream" and not held:  # and went out (not held, not overridden by the UI)
                     self._record_latency(self.clock() - self._latency_stamp)
                 self._latency_stamp = None
+            if ui_stamp is not None and source == "ui" and not held:
+                with self._lat_lock:
+                    self._ui_latencies.append((self.clock() - ui_stamp) * 1e3)
             state = self.hand.read()
         except HandError as exc:
             self._lose_hand(exc)
@@ -564,9 +578,15 @@ class ControlLoop:
 
     def _record_latency(self, seconds: float) -> None:
         """A stream sample's arrival -> command sent (the tick that first used it)."""
-        self._latencies.append(seconds * 1e3)
-        self.stats.stream_latency_ms = seconds * 1e3
-        self.stats.stream_latency_p99_ms = float(np.percentile(self._latencies, 99))
+        with self._lat_lock:
+            self._latencies.append(seconds * 1e3)
+            self.stats.stream_latency_ms = seconds * 1e3
+            self.stats.stream_latency_p99_ms = float(np.percentile(self._latencies, 99))
+
+    def latency_samples(self) -> dict[str, np.ndarray]:
+        """Copies of the recent input-to-command latencies, ms: {"ui": ..., "stream": ...} (any thread)."""
+        with self._lat_lock:
+            return {"ui": np.array(self._ui_latencies), "stream": np.array(self._latencies)}
 
     def _send(self, q_ref: np.ndarray, wrist):
         """Command (and in sim advance); returns (q_sent, wrist target sent or None)."""

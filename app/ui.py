@@ -18,17 +18,22 @@ from pathlib import Path
 
 import numpy as np
 
+from app.feel import INTACT, ObjectWatch, latency_summary
 from app.loop import ControlLoop, TickRecord
 from app.security import OutsideRootError, inside_root
 from app.ui_control import ControlPanel, Handoff
+from app.ui_plots import FeelSink, LivePlots
 from app.ui_record import IDLE, RECORDING, STOPPED, RecordingSession
-from app.ui_scene import SceneView, SimSnapshot
+from app.ui_scene import GHOST_CMD_RGB, GHOST_CRP_RGB, SceneView, SimSnapshot
 from hands.spec import HandSpec
 from scenes.operators import min_jerk
 from teleop.assist import MODE_USES_CURRENT, MODES, RETARGETING, load_crp_assist
 
 NO_CHECKPOINT = "(none found)"
 OUTCOMES = ("unmarked", "success", "failure")
+SHORTCUTS = (("Space", "Record / Stop"), ("Esc", "E-STOP (engage only)")) + tuple(
+    (str(i + 1), f"Assist: {m}") for i, m in enumerate(MODES)
+)
 
 
 @dataclass
@@ -126,10 +131,11 @@ def keypoint_summary(server, loop_stats) -> str:
 GROUND_TRUTH_TITLE = "Simulation ground truth"
 
 
-def ground_truth_summary(record, spec: HandSpec) -> str:
-    """The sim-only readout: fingertip contact forces and each object's deformation state, from a
-    tick record (`forces`, `objects`), as markdown; "" on a real hand. Display only: no model and
-    no operator sees these."""
+def ground_truth_summary(record, spec: HandSpec, states: dict[str, tuple[str, str]] | None = None) -> str:
+    """The sim-only readout: fingertip contact forces and each object's state, from a tick record
+    (`forces`, `objects`), as markdown; "" on a real hand. Display only: no model and no operator
+    sees these. states: {object: (state, motion)} from `app.feel.ObjectWatch` (FeelSink.object_states);
+    an object not in it reads DEFORMED or intact from its own flag."""
     if record is None or (record.forces is None and not record.objects):
         return ""
     lines = [f"**{GROUND_TRUTH_TITLE}** (not seen by any model)"]
@@ -137,11 +143,99 @@ def ground_truth_summary(record, spec: HandSpec) -> str:
         tips = " · ".join(f"{finger} {f:.2f}" for (finger, _), f in zip(spec.fingers, record.forces))
         lines.append(f"Fingertip force (N): {tips}")
     for name, o in (record.objects or {}).items():
-        state = "**DEFORMED**" if o["deformed"] else "intact"
-        state += f" ({o['set_mm']:.1f} mm set)"
-        height = f" · height {o['lift_mm']:.0f} mm" if "lift_mm" in o else ""
-        lines.append(f"{name}: {state} · contact {o['force_n']:.2f} N{height}")
+        state, motion = (states or {}).get(name) or (ObjectWatch.state(o), "")
+        text = f"**{state}**" if state != INTACT else state
+        text += f" ({o['set_mm']:.1f} mm set) · contact {o['force_n']:.2f} N"
+        if "lift_mm" in o:
+            text += f" · height {o['lift_mm']:.0f} mm"
+        if "peak_force_n" in o:
+            text += f" · peak {o['peak_force_n']:.2f} N"
+        if motion:
+            text += f" · **{motion}**"
+        lines.append(f"{name}: {text}")
     return "\n\n".join(lines)
+
+
+def override_summary(feel: FeelSink) -> tuple[str, str]:
+    """(per-finger q_ref - q_cmd line, warning or "") for the status panel."""
+    w = feel.overrides
+    per = " · ".join(f"{n} {d:+.2f}" for n, d in zip(w.names, w.delta))
+    line = f"**Assist vs command** (q_ref - q_cmd, rad, + = more closed than commanded): {per}"
+    active = w.active()
+    if not active:
+        return line, ""
+    fingers = ", ".join(f"{o.finger} {o.delta_rad:+.2f} rad for {o.seconds:.1f} s" for o in active)
+    return line, f"**ASSIST OVERRIDING YOUR COMMAND:** {fingers}"
+
+
+def latency_line(samples: dict[str, np.ndarray]) -> str:
+    """Input-to-command latency (arrival -> command sent) per input, or "" before any."""
+    parts = []
+    for key, label in (("ui", "sliders / drags"), ("stream", "keypoints")):
+        text = latency_summary(samples.get(key, np.zeros(0)))
+        if text:
+            parts.append(f"{label} {text}")
+    return f"**Input → command:** {' · '.join(parts)}" if parts else ""
+
+
+def _hex(rgb) -> str:
+    return "#" + "".join(f"{int(c):02x}" for c in rgb)
+
+
+LEGEND = (
+    f'<span style="color:{_hex(GHOST_CMD_RGB)}">■</span> blue ghost: your command q_cmd · '
+    f'<span style="color:{_hex(GHOST_CRP_RGB)}">■</span> orange ghost: the target sent (CRP modes) · '
+    "solid hand: the hand as simulated / measured · fingertip dots: grey = no press, red = pressing "
+    "(contact force in sim, motor current on a real hand)"
+)
+
+# Keyboard shortcuts. viser has no key events for Python, so a small script in the page (an
+# HTML element's image error handler, which React's innerHTML runs; <script> tags would not)
+# clicks the same buttons and dropdown the operator would: every press goes through the same
+# callbacks and control hand-over as a click. Space and digits are ignored while typing in a
+# field; Esc always engages the E-stop (never releases it).
+KEYS_JS = """
+if (!window.__catKeys) { window.__catKeys = true;
+  const byText = (t) => [...document.querySelectorAll('button')].find(b => b.innerText.trim() === t);
+  const modes = MODES_JSON;
+  window.addEventListener('keydown', (e) => {
+    const el = e.target, tag = (el && el.tagName) || '';
+    const typing = tag === 'INPUT' || tag === 'TEXTAREA' || tag === 'SELECT' || (el && el.isContentEditable);
+    if (e.key === 'Escape') { const b = byText('E-STOP'); if (b) { b.click(); } return; }
+    if (typing || e.ctrlKey || e.metaKey || e.altKey) return;
+    if (e.key === ' ') {
+      const b = byText('Record') || byText('Stop');
+      if (b) { e.preventDefault(); e.stopPropagation(); b.click(); }
+      return;
+    }
+    const i = '123456789'.indexOf(e.key);
+    if (i < 0 || i >= modes.length) return;
+    const label = [...document.querySelectorAll('label')].find(l => l.innerText.trim() === 'Assist');
+    const row = label && label.closest('.mantine-Flex-root');
+    const box = row && row.querySelector('input[role=combobox]');
+    if (!box) return;
+    e.preventDefault();
+    box.click();
+    setTimeout(() => {
+      const opt = [...document.querySelectorAll('[role=option]')].find(o => o.innerText.trim() === modes[i]);
+      if (opt) { opt.click(); } else { box.click(); }
+    }, 50);
+  }, true);
+}
+"""
+
+
+def shortcuts_html(modes=MODES) -> str:
+    """The shortcut list and the script behind it (`KEYS_JS`), as one HTML element's content."""
+    import html
+    import json
+
+    js = KEYS_JS.replace("MODES_JSON", json.dumps(list(modes)))
+    items = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in SHORTCUTS)
+    return (
+        f'<div style="font-size:0.85em"><b>Keyboard shortcuts</b><ul style="margin:0">{items}</ul></div>'
+        f'<img src="data:," alt="" style="display:none" onerror="{html.escape(js, quote=True)}">'
+    )
 
 
 class StudioUI:
@@ -163,7 +257,15 @@ class StudioUI:
         # sent (captured on viser's event loop before the refresh thread can overwrite the handle).
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="studio-ui-cb")
         self._shown_mode = loop.mode
+        self._arrival: float | None = None  # the value callback running now: its message's arrival
+        self._loading: tuple[str, str, float] | None = None  # (mode, checkpoint, since) while one loads
+        self._override_warned = False
+        # what the hand feels (plots, override and object watches, fingertip markers): a cheap sink
+        self.feel = FeelSink(self.spec, loop.cfg.hz, sim=loop.hand.sim is not None)
+        loop.sinks.append(self.feel)
         self.view = SceneView(server, ctx.model, ctx.qpos_idx)
+        if ctx.site_ids is not None:
+            self.view.add_tip_markers(ctx.site_ids)
         self._aim_camera()
         self._build()
         server.on_client_connect(self.control.connect)
@@ -205,9 +307,13 @@ class StudioUI:
         self.status = gui.add_markdown("starting...", order=-97)
         # sim only: what the simulation knows and no model sees (contact forces, deformation)
         self.truth = gui.add_markdown("", order=-96.5, visible=self.loop.hand.sim is not None)
+        self.override = gui.add_markdown("", order=-96.4)
         with gui.add_folder("Assist"):
             self.assist = gui.add_dropdown("Assist", MODES, initial_value=RETARGETING)
             self._on_value(self.assist, self._on_assist)
+            # shown while a checkpoint loads (seconds: torch, the model, its first call)
+            self.loading_bar = gui.add_progress_bar(100.0, animated=True, visible=False)
+            self.loading_md = gui.add_markdown("", visible=False)
             self.ckpt: dict[str, object] = {}
             self._ckpt_paths: dict[str, dict[str, Path]] = {}  # mode -> shown name -> file
             for mode in MODE_USES_CURRENT:
@@ -290,6 +396,10 @@ class StudioUI:
                         )
                         self._on_value(s, lambda e, v, j=j: self._on_slider(e, v, j))
                         self.sliders.append((j, s))
+        self.plots = LivePlots(gui, self.feel, spec)
+        with gui.add_folder("Legend and shortcuts", expand_by_default=False):
+            self.legend = gui.add_html(f'<div style="font-size:0.85em">{LEGEND}</div>')
+            self.shortcuts = gui.add_html(shortcuts_html())
         if self.ctx.telemetry is not None or self.ctx.rerun_url:
             link = f"[Open the Rerun viewer]({self.ctx.rerun_url})" if self.ctx.rerun_url else "Rerun: on"
             gui.add_markdown(link)
@@ -324,8 +434,13 @@ class StudioUI:
         """Call `fn(event, value)` on update, `value` being what the client sent."""
 
         async def cb(event) -> None:
-            value = event.target.value
-            fut = asyncio.get_running_loop().run_in_executor(self._executor, fn, event, value)
+            value, arrival = event.target.value, self.loop.clock()
+
+            def run() -> None:
+                self._arrival = arrival  # only this executor's one thread reads it
+                fn(event, value)
+
+            fut = asyncio.get_running_loop().run_in_executor(self._executor, run)
             fut.add_done_callback(self._report)
 
         handle.on_update(cb)
@@ -358,7 +473,7 @@ class StudioUI:
             return
         q = self.loop.q_cmd
         q[j] = float(value)
-        self.loop.set_command(q, source="ui")
+        self.loop.set_command(q, source="ui", arrival=self._arrival)
 
     def _on_grasp(self, event, value) -> None:
         if event.client_id is None:
@@ -370,7 +485,7 @@ class StudioUI:
         self._grasp_value = g
         lo, hi = self._grasp_poses
         q = lo + g * (hi - lo)
-        self.loop.set_command(q, source="ui")
+        self.loop.set_command(q, source="ui", arrival=self._arrival)
         self._sync_sliders(q)
 
     _grasp_value = 0.0
@@ -403,7 +518,22 @@ class StudioUI:
         if path is None:
             raise RuntimeError(f"checkpoint {dd.value!r} is not one of those listed for {mode!r}")
         has_wrist = self.loop.hand.sim is not None  # the real hands here have no arm
-        self.loop.set_assist(mode, load_crp_assist(path, mode, self.spec, has_wrist=has_wrist))
+        self._loading = (mode, path.name, time.monotonic())
+        self._show_loading()
+        try:
+            assist = load_crp_assist(path, mode, self.spec, has_wrist=has_wrist)
+        finally:
+            self._loading = None
+            self._show_loading()
+        self.loop.set_assist(mode, assist)
+
+    def _show_loading(self) -> None:
+        """The Assist folder's loading indicator (callback thread at start / end, refresh thread between)."""
+        loading = self._loading
+        if loading is not None:
+            mode, name, since = loading
+            self.loading_md.content = f"**Loading {name} for {mode}...** {time.monotonic() - since:.0f} s"
+        self.loading_bar.visible = self.loading_md.visible = loading is not None
 
     def _on_checkpoint(self, event, mode: str) -> None:
         if event.client_id is None:
@@ -496,6 +626,7 @@ class StudioUI:
             event.target.position = tip  # a viewer's drag snaps back to the controller's command
             return
         try:
+            arrival = self.loop.clock()
             q_now = self.loop.q_cmd
             # both from an FK of q_now itself (SceneView locks its scratch data; a ghost never leaks in)
             world = self.view.site_positions(snap, self.ctx.site_ids, q_now)
@@ -505,7 +636,7 @@ class StudioUI:
             weights = np.zeros(len(world))
             weights[i] = 1.0
             q = self.ctx.ik.solve(targets, q_init=q_now, weights=weights)
-            self.loop.set_command(q, source="ui")
+            self.loop.set_command(q, source="ui", arrival=arrival)
             self._sync_sliders(q)
         except Exception as exc:
             self._warn(f"fingertip target: {exc}")
@@ -624,6 +755,8 @@ class StudioUI:
             try:
                 if snap is not None:
                     self.view.update(snap)
+                    self.view.set_tip_colors(self.feel.levels)
+                self.plots.refresh(t0)
                 if t0 - last_status > 0.25:
                     last_status = t0
                     self.control.refresh()  # lapse hand-over requests nobody answered
@@ -657,11 +790,28 @@ class StudioUI:
         keypoints = keypoint_summary(self.ctx.keypoints, stats)
         if keypoints:
             lines.insert(-1, f"**Keypoints:** {keypoints}")
+        latency = latency_line(loop.latency_samples())
+        if latency:
+            lines.insert(3, latency)
+        if self._loading is not None:
+            mode, name, since = self._loading
+            lines.insert(2, f"**Loading {name} for {mode}...** ({time.monotonic() - since:.0f} s)")
+            self._show_loading()
+        per_finger, overriding = override_summary(self.feel)
+        if overriding:
+            lines.insert(2, overriding)
+            if not self._override_warned:  # once per override episode, into the warnings and the log
+                self._override_warned = True
+                self.loop.warn(overriding.replace("**", ""))
+        else:
+            self._override_warned = False
         if loop.error is not None:
             lines.insert(0, f"**LOOP STOPPED: {loop.error}**")
         self.status.content = "\n\n".join(lines)
+        self.override.content = per_finger
         if self.truth.visible:
-            self.truth.content = ground_truth_summary(loop.last_record, self.spec)
+            states = dict(self.feel.object_states)
+            self.truth.content = ground_truth_summary(loop.last_record, self.spec, states)
         if loop.mode != self._shown_mode:  # the loop switched (a request, or a fallback after an error)
             self._shown_mode = loop.mode
             self.assist.value = loop.mode
@@ -696,6 +846,8 @@ class StudioUI:
             self.retrain_use.visible = True
 
     def close(self) -> None:
+        if self.feel in self.loop.sinks:
+            self.loop.sinks.remove(self.feel)
         self._stop.set()
         self._thread.join(2.0)
         self._executor.shutdown(wait=False, cancel_futures=True)

@@ -2,7 +2,9 @@
 
 Three copies of the hand are drawn: the simulated one (solid, with the
 scene's objects), a translucent ghost at the operator's command `q_cmd` and
-a second ghost at the target sent (the CRP) while a CRP mode runs. Poses
+a second ghost at the target sent (the CRP) while a CRP mode runs. A marker on each fingertip
+of the simulated (or measured) hand turns from grey to red with how hard that finger presses
+(contact force in sim, motor current on a real hand; `set_tip_colors`). Poses
 come from forward kinematics on a private `MjData` filled from a snapshot of
 the loop's state, so the UI thread never touches the simulation's data.
 
@@ -21,6 +23,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 import trimesh
+
+from app.feel import IDLE_RGB, press_rgb
 
 GT = mujoco.mjtGeom
 GHOST_CMD_RGB = (80, 160, 255)
@@ -92,6 +96,28 @@ class SceneView:
         self.ghost_cmd = self._add_copy("/ghost_cmd", self.hand, opacity=0.25, rgb=GHOST_CMD_RGB)
         self.ghost_crp = self._add_copy("/ghost_crp", self.hand, opacity=0.3, rgb=GHOST_CRP_RGB)
         self.updates = 0
+        self.tip_sites: np.ndarray | None = None
+        self.tip_markers: list = []
+        self.tip_rgb: list[tuple[int, int, int]] = []
+
+    def add_tip_markers(self, sites, radius: float = 0.009) -> None:
+        """A sphere on each of `sites` (ids, one per finger), drawn over the hand (no depth test)."""
+        self.tip_sites = np.asarray(sites)
+        for i in range(len(self.tip_sites)):
+            self.tip_markers.append(
+                self.server.scene.add_icosphere(
+                    f"/tips/tip{i}", radius=radius, color=IDLE_RGB, opacity=0.85, cast_shadow=False
+                )
+            )
+            self.tip_rgb.append(IDLE_RGB)
+
+    def set_tip_colors(self, levels) -> None:
+        """levels (n_fingers,) 0..1: colour each marker; only changed colours are sent."""
+        for i, (marker, level) in enumerate(zip(self.tip_markers, levels)):
+            rgb = press_rgb(float(level), 1.0)
+            if rgb != self.tip_rgb[i]:
+                marker.color = rgb
+                self.tip_rgb[i] = rgb
 
     def _add_copy(self, root: str, bodies, opacity, rgb) -> dict[int, object]:
         m = self.model
@@ -174,7 +200,11 @@ class SceneView:
                 self._poses(snap, snap.q_ref),
                 self._poses(snap, None),
             )
+            tips = None if self.tip_sites is None else self._data.site_xpos[self.tip_sites].copy()
         with self.server.atomic():
+            if tips is not None:
+                for marker, pos in zip(self.tip_markers, tips):
+                    marker.position = pos
             self._place(self.ghost_cmd, cmd)
             self._place(self.ghost_crp, crp)
             self._place(self.frames, sim)

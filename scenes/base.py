@@ -91,7 +91,9 @@ class Scene(abc.ABC):
     def ground_truth(self) -> dict[str, dict[str, float | bool]]:
         """Simulation ground truth, for display only (the studio's readout, Rerun; never a model's
         input nor an operator's): {object: {"force_n": hand contact force now (N), "set_mm":
-        permanent set (mm), "deformed": bool}}. Empty for a scene without objects."""
+        permanent set (mm), "deformed": bool, optionally "peak_force_n" (N, largest since reset),
+        "deforming" (bool, above its yield force now), "lift_mm", "dropped"}}. Empty for a scene
+        without objects."""
         return {}
 
     def grasp_aid(self) -> GraspAid | None:

@@ -338,6 +338,7 @@ class GraspScene(HandObjectScene, Scene):
         out = super().ground_truth()
         height = float(self.bound.pos(self.data)[2] - self.rest_z)
         out[self.object_name]["lift_mm"] = 1e3 * height
+        out[self.object_name]["dropped"] = bool(self.dropped)
         return out
 
     def grasp_aid(self) -> GraspAid:

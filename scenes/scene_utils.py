@@ -440,11 +440,20 @@ class HandObjectScene:
         self.steps = 0
 
     def ground_truth(self) -> dict[str, dict[str, float | bool]]:
-        """{object: {"force_n", "set_mm", "deformed"}} from the deformation tracking (Scene.ground_truth)."""
-        return {
-            name: {"force_n": float(self._force[name]), "set_mm": 1e3 * d.set, "deformed": bool(d.deformed)}
-            for name, d in self.deformation.items()
-        }
+        """{object: {"force_n", "set_mm", "deformed", "peak_force_n", "deforming"}} from the deformation
+        tracking (Scene.ground_truth); "deforming": the force now is above the object's yield force
+        and its peak, so the permanent set grows this tick."""
+        out = {}
+        for name, d in self.deformation.items():
+            force, yield_n = float(self._force[name]), d.spec.yield_force
+            out[name] = {
+                "force_n": force,
+                "set_mm": 1e3 * d.set,
+                "deformed": bool(d.deformed),
+                "peak_force_n": float(d.peak_force),
+                "deforming": bool(yield_n is not None and force > yield_n and force >= d.peak_force),
+            }
+        return out
 
     def step(self, cmd) -> np.ndarray:
         q_sent = self.hand.command(cmd.q_ref)

@@ -382,3 +382,20 @@ def test_a_frame_function_may_skip_a_tick(spec):
     loop.attach_recorder(Rec(), lambda r: None if r.tick % 2 else r.tick)
     loop.run_for(5)
     assert frames == [0, 2, 4] and loop.stats.frames_recorded == 3
+
+
+def test_ui_command_latency_is_arrival_to_sent_and_skips_held_ticks(spec):
+    loop, hand, clock = make_loop(spec)
+    clock.t = 1.0
+    loop.set_command(np.full(spec.n_joints, 0.1), source="ui", arrival=0.96)  # arrived 40 ms ago
+    loop.step_once()
+    loop.step_once()  # no new command: no new sample
+    np.testing.assert_allclose(loop.latency_samples()["ui"], [40.0])
+    loop.set_command(np.full(spec.n_joints, 0.2))  # arrival None: stamped now
+    clock.t = 1.01
+    loop.step_once()
+    np.testing.assert_allclose(loop.latency_samples()["ui"], [40.0, 10.0])
+    loop.set_estop(True)
+    loop.set_command(np.full(spec.n_joints, 0.3), arrival=1.0)
+    loop.step_once()  # held by the E-stop: nothing went out, no latency
+    assert len(loop.latency_samples()["ui"]) == 2 and len(loop.latency_samples()["stream"]) == 0

@@ -1,0 +1,184 @@
+"""The studio's live plots: the last few seconds of what each finger is told, sent and feels.
+
+`FeelSink` is a tick sink (loop thread, cheap): one row of per-finger means per tick into a
+bounded `Ring` (only while plots are on), and, always, the override and object watches the
+status panel reads. `LivePlots` owns viser's uPlot elements and redraws them from the ring at
+`PLOT_HZ`, on the UI refresh thread, never on the loop's.
+
+Per finger: the operator's command q_cmd, the target sent q_ref (the CRP when a CRP mode runs),
+the measured q (rad, means over the finger's joints) and the raw motor current. In simulation,
+also the fingertip contact forces and the object's permanent set, labelled simulation ground
+truth: no model and no operator input ever sees them.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from app.feel import ObjectWatch, OverrideWatch, Ring, finger_means
+
+WINDOW_S = 5.0  # s of history shown
+PLOT_HZ = 10.0  # redraws per second (independent of the control rate)
+FORCE_FULL_N = 2.0  # a fingertip marker is fully red at this contact force (sim)
+CMD_RGB, REF_RGB, MEAS_RGB = "#3f8fff", "#ff8c28", "#222222"
+FINGER_RGB = ("#1f77b4", "#2ca02c", "#9467bd", "#d62728", "#8c564b", "#e377c2")
+GROUND_TRUTH_LABEL = "simulation ground truth"
+
+
+class FeelSink:
+    """Tick sink: per-finger rows for the plots, override and object watches, fingertip press levels.
+
+    spec: the hand; hz: control rate (sizes the ring to `window_s`); sim: forces / objects exist.
+    Row layout (`columns`): t, then per finger q_cmd, q_ref, q, current, force, then set_mm and the
+    hand's contact force on the first object.
+    """
+
+    stage = "ui"
+
+    def __init__(self, spec, hz: float, sim: bool, window_s: float = WINDOW_S):
+        self.spec = spec
+        self.sim = sim
+        self.fingers = spec.fingers
+        self.nf = len(spec.fingers)
+        self.ring = Ring(int(window_s * hz) + 1, 1 + 5 * self.nf + 2)
+        self.enabled = True
+        self._lock = threading.Lock()  # ring: appended on the loop thread, copied on the UI thread
+        self.overrides = OverrideWatch(spec.fingers)
+        self.objects: dict[str, ObjectWatch] = {}
+        self.object_states: dict[str, str] = {}
+        self.levels = np.zeros(self.nf)  # 0..1 per finger: how hard it presses (markers)
+        # current full scale per joint: the torque limit in current units
+        self._i_full = np.asarray(spec.torque_limit) / np.asarray(spec.current.k_tau)
+
+    def __call__(self, record) -> None:
+        q_cmd, q_ref = record.q_cmd, record.q_ref
+        self.overrides.update(record.wall, q_cmd, q_ref, record.held)
+        current = np.asarray(record.state.current, dtype=np.float64)
+        if record.forces is not None:
+            forces = np.asarray(record.forces[: self.nf], dtype=np.float64)
+            self.levels = np.clip(forces / FORCE_FULL_N, 0.0, 1.0)
+        else:
+            forces = np.zeros(self.nf)
+            frac = np.abs(current) / self._i_full
+            self.levels = np.clip([frac[list(idx)].max() for _, idx in self.fingers], 0.0, 1.0)
+        set_mm = obj_force = 0.0
+        if record.objects:
+            wrist_z = None if record.wrist_meas_pos is None else float(record.wrist_meas_pos[2])
+            for name, truth in record.objects.items():
+                watch = self.objects.setdefault(name, ObjectWatch())
+                self.object_states[name] = watch.update(truth, wrist_z)
+            first = next(iter(record.objects.values()))
+            set_mm, obj_force = float(first["set_mm"]), float(first["force_n"])
+        if not self.enabled:
+            return
+        row = np.concatenate(
+            [
+                [record.wall],
+                finger_means(q_cmd, self.fingers),
+                finger_means(q_ref, self.fingers),
+                finger_means(np.asarray(record.state.q), self.fingers),
+                finger_means(current, self.fingers),
+                forces,
+                [set_mm, obj_force],
+            ]
+        )
+        with self._lock:
+            self.ring.append(row)
+
+    def window(self) -> np.ndarray:
+        """(rows, width) copy of the buffered rows, oldest first."""
+        with self._lock:
+            return self.ring.values()
+
+    def column(self, rows: np.ndarray, what: str, finger: int = 0) -> np.ndarray:
+        """One column of `window()` rows: what in q_cmd, q_ref, q, current, force, set_mm, obj_force."""
+        block = ("q_cmd", "q_ref", "q", "current", "force")
+        if what in block:
+            return rows[:, 1 + block.index(what) * self.nf + finger]
+        return rows[:, 1 + 5 * self.nf + ("set_mm", "obj_force").index(what)]
+
+    def set_enabled(self, on: bool) -> None:
+        self.enabled = bool(on)
+        if not on:
+            with self._lock:
+                self.ring.clear()
+
+
+def _series(label: str, rgb: str, dash: bool = False) -> dict:
+    s = {"label": label, "stroke": rgb, "width": 1.5}
+    if dash:
+        s["dash"] = [6, 4]
+    return s
+
+
+class LivePlots:
+    """The plots folder: a toggle and one uPlot per quantity, redrawn from `sink` at `PLOT_HZ`."""
+
+    def __init__(self, gui, sink: FeelSink, spec, order: float | None = None):
+        self.sink = sink
+        self.spec = spec
+        self.redraws = 0
+        self._last = 0.0
+        x = {"label": "s"}
+        empty = np.zeros(2)
+        self.plots: dict[str, tuple[object, list]] = {}  # name -> (handle, [(what, finger)])
+        with gui.add_folder("Live plots", order=order):
+            self.toggle = gui.add_checkbox("Show plots", initial_value=True)
+            self.toggle.on_update(self._on_toggle)
+            self.note = gui.add_markdown(
+                f"Last {WINDOW_S:g} s, means over each finger's joints, redrawn at {PLOT_HZ:g} Hz. "
+                "Blue: your command q_cmd; orange dashed: the target sent q_ref (the CRP under a CRP "
+                "mode): a gap between them is the assist overriding you; black: measured q."
+            )
+            for f, (finger, _) in enumerate(spec.fingers):
+                cols = [("q_cmd", f), ("q_ref", f), ("q", f)]
+                series = (
+                    x,
+                    _series("q_cmd", CMD_RGB),
+                    _series("q_ref sent", REF_RGB, dash=True),
+                    _series("q", MEAS_RGB),
+                )
+                self._add(gui, f"{finger} (rad)", cols, series, empty)
+            cols = [("current", f) for f in range(len(spec.fingers))]
+            series = (x, *(_series(n, FINGER_RGB[i % 6]) for i, (n, _) in enumerate(spec.fingers)))
+            self._add(gui, f"Motor current ({spec.current_unit}, raw)", cols, series, empty)
+            if sink.sim:
+                cols = [("force", f) for f in range(len(spec.fingers))]
+                self._add(gui, f"Fingertip contact force (N), {GROUND_TRUTH_LABEL}", cols, series, empty)
+                cols = [("set_mm", 0), ("obj_force", 0)]
+                series = (x, _series("set (mm)", "#d62728"), _series("contact (N)", "#555555"))
+                self._add(gui, f"Object deformation, {GROUND_TRUTH_LABEL}", cols, series, empty)
+
+    def _add(self, gui, title: str, cols, series, empty) -> None:
+        handle = gui.add_uplot(
+            data=tuple(empty for _ in range(len(cols) + 1)),
+            series=series,
+            title=title,
+            scales={"x": {"time": False}, "y": {"auto": True}},
+            legend={"show": True},
+            aspect=2.5,
+        )
+        self.plots[title] = (handle, cols)
+
+    def _on_toggle(self, event) -> None:
+        # display only (not the hand): any client may switch the plots; they switch for all
+        on = bool(event.target.value)
+        self.sink.set_enabled(on)
+        for handle, _ in self.plots.values():
+            handle.visible = on
+
+    def refresh(self, now: float) -> bool:
+        """Redraw if a plot period has passed since the last one (now: s, monotonic). True if drawn."""
+        if not self.sink.enabled or now - self._last < 1.0 / PLOT_HZ:
+            return False
+        self._last = now
+        rows = self.sink.window()
+        if len(rows) < 2:
+            return False
+        t = rows[:, 0] - rows[-1, 0]  # s before the newest tick
+        for handle, cols in self.plots.values():
+            handle.data = (t, *(self.sink.column(rows, what, f) for what, f in cols))
+        self.redraws += 1
+        return True
