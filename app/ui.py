@@ -156,16 +156,18 @@ def ground_truth_summary(record, spec: HandSpec, states: dict[str, tuple[str, st
     return "\n\n".join(lines)
 
 
+OVERRIDE_TITLE = "ASSIST OVERRIDING YOUR COMMAND"
+
+
 def override_summary(feel: FeelSink) -> tuple[str, str]:
-    """(per-finger q_ref - q_cmd line, warning or "") for the status panel."""
+    """(per-finger q_ref - q_cmd line, the fingers overridden past the hold time or "")."""
     w = feel.overrides
     per = " · ".join(f"{n} {d:+.2f}" for n, d in zip(w.names, w.delta))
     line = f"**Assist vs command** (q_ref - q_cmd, rad, + = more closed than commanded): {per}"
     active = w.active()
     if not active:
         return line, ""
-    fingers = ", ".join(f"{o.finger} {o.delta_rad:+.2f} rad for {o.seconds:.1f} s" for o in active)
-    return line, f"**ASSIST OVERRIDING YOUR COMMAND:** {fingers}"
+    return line, ", ".join(f"{o.finger} {o.delta_rad:+.2f} rad for {o.seconds:.1f} s" for o in active)
 
 
 def latency_line(samples: dict[str, np.ndarray]) -> str:
@@ -331,6 +333,11 @@ class StudioUI:
                 if not self.ctx.checkpoints.get(m)
             ]
             self.assist_note = gui.add_markdown("\n\n".join(reasons))
+        # right under the Assist control: what the assist does to the command, and what the hand feels
+        self.plots = LivePlots(gui, self.feel, spec)
+        with gui.add_folder("Legend and shortcuts", expand_by_default=False):
+            self.legend = gui.add_html(f'<div style="font-size:0.85em">{LEGEND}</div>')
+            self.shortcuts = gui.add_html(shortcuts_html())
         with gui.add_folder("Recording"):
             self.record = gui.add_button("Record", icon=None)
             self.record.on_click(self._on_record)
@@ -396,10 +403,6 @@ class StudioUI:
                         )
                         self._on_value(s, lambda e, v, j=j: self._on_slider(e, v, j))
                         self.sliders.append((j, s))
-        self.plots = LivePlots(gui, self.feel, spec)
-        with gui.add_folder("Legend and shortcuts", expand_by_default=False):
-            self.legend = gui.add_html(f'<div style="font-size:0.85em">{LEGEND}</div>')
-            self.shortcuts = gui.add_html(shortcuts_html())
         if self.ctx.telemetry is not None or self.ctx.rerun_url:
             link = f"[Open the Rerun viewer]({self.ctx.rerun_url})" if self.ctx.rerun_url else "Rerun: on"
             gui.add_markdown(link)
@@ -799,10 +802,10 @@ class StudioUI:
             self._show_loading()
         per_finger, overriding = override_summary(self.feel)
         if overriding:
-            lines.insert(2, overriding)
+            lines.insert(2, f"**{OVERRIDE_TITLE}:** {overriding}")
             if not self._override_warned:  # once per override episode, into the warnings and the log
                 self._override_warned = True
-                self.loop.warn(overriding.replace("**", ""))
+                self.loop.warn(f"the assist held the hand away from the command: {overriding}")
         else:
             self._override_warned = False
         if loop.error is not None:

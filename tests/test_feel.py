@@ -177,7 +177,7 @@ def test_status_lines_from_the_sink(spec):
         sink(record(spec, k, np.zeros(n), ref))
     line, warning = override_summary(sink)
     assert f"{spec.fingers[0][0]} +0.40" in line
-    assert warning.startswith("**ASSIST OVERRIDING YOUR COMMAND:**") and "for 1.3 s" in warning
+    assert warning.startswith(f"{spec.fingers[0][0]} +0.40 rad for 1.3 s")
     truth = {
         "foam_cup": {"force_n": 2.0, "set_mm": 1.0, "deformed": True, "peak_force_n": 2.5, "lift_mm": 30.0}
     }

@@ -4,8 +4,10 @@ One studio (sim LEAP on the grasp scene with the foam cup, the shipped checkpoin
 and headless Chromium. The page resets the scene, presses "Approach object", slams the grasp
 slider to 1.0 (a novice with no regard for the cup; the loop's rate limit ramps it over a few
 ticks), presses "Lift" and reads the
-"Simulation ground truth" readout: under Retargeting the cup is crushed and carried up; Reset
-scene brings it back intact. Which mode keeps the cup whole on this same input is measured by
+"Simulation ground truth" readout: under Retargeting the cup is crushed (its peak force above the
+yield force) and carried up, neither slipping nor dropped, while the fingertip marker of the finger
+pressing hardest turns red; Reset scene brings it back intact and the markers grey. Which mode
+keeps the cup whole on this same input is measured by
 `benchmarks/bench_foam.py` (`slider_*` figures: the same loop, scene and Task-panel motions,
 deterministic), not here: on a loaded machine the browser's slider updates land on other ticks
 from run to run, and a grasp at the cup's yield force decides on a tick.
@@ -20,12 +22,14 @@ import time
 import pytest
 from test_studio_browser import ARGS, CHROMIUM, choose, free_port, set_number, wait_until
 
+from app.feel import IDLE_RGB
 from app.studio import Config, Studio
 from teleop.assist import RETARGETING
 
 pytestmark = pytest.mark.browser
 TRUTH = re.compile(
-    r"foam_cup: (DEFORMED|intact) \(([\d.]+) mm set\) · contact ([\d.]+) N · height (-?\d+) mm"
+    r"foam_cup: (DEFORMED|DEFORMING|intact) \(([\d.]+) mm set\) · contact ([\d.]+) N · height (-?\d+) mm"
+    r" · peak ([\d.]+) N"
 )
 
 
@@ -68,11 +72,16 @@ def ticks_later(studio, n: int, timeout: float = 60.0) -> None:
 
 
 def readout(page) -> tuple[str, float, int]:
-    """(DEFORMED | intact, contact force N, height mm) as the page shows them."""
+    """(DEFORMED | DEFORMING | intact, contact force N, height mm) as the page shows them."""
     text = page.get_by_text("foam_cup:", exact=False).first.inner_text()
     m = TRUTH.search(text)
     assert m, text
+    assert "SLIPPING" not in text and "DROPPED" not in text, text  # the cup stays put in the hand
     return m.group(1), float(m.group(3)), int(m.group(4))
+
+
+def peak(page) -> float:
+    return float(TRUTH.search(page.get_by_text("foam_cup:", exact=False).first.inner_text()).group(5))
 
 
 def novice_grasp_and_lift(page, studio, mode: str) -> tuple[str, float, int]:
@@ -88,6 +97,11 @@ def novice_grasp_and_lift(page, studio, mode: str) -> tuple[str, float, int]:
     set_number(page, "grasp", 1.0)
     wait_until(lambda: studio.ui._grasp_value >= 0.99, timeout=60, what="grasp slider at 1.0")
     ticks_later(studio, 30)
+    # the fingertip markers of the fingers pressing the cup turn red (contact force, sim)
+    forces = studio.loop.last_record.forces
+    pressing = int(forces.argmax())
+    assert forces[pressing] > 0.2, forces
+    wait_until(lambda: studio.ui.view.tip_rgb[pressing] != IDLE_RGB, what="marker coloured by the press")
     page.get_by_role("button", name="Lift", exact=True).click()
     ticks_later(studio, 75)  # 1.5 s up, 1 s held
     time.sleep(0.5)  # the readout refreshes at view_hz
@@ -96,11 +110,14 @@ def novice_grasp_and_lift(page, studio, mode: str) -> tuple[str, float, int]:
 
 def test_retargeting_crushes_the_cup_and_reset_scene_brings_it_back(page, studio):
     state, force, height = novice_grasp_and_lift(page, studio, RETARGETING)
-    assert state == "DEFORMED" and force > 0.1, (force, height)  # crushed, and still in the hand
+    # crushed, and still in the hand (DEFORMING: a tick at a new peak force, crushed further still)
+    assert state in ("DEFORMED", "DEFORMING") and force > 0.1, (state, force, height)
     assert height >= 40, height  # Lift raised it 4 cm or more
+    assert peak(page) > 1.5  # above the cup's yield force at some point
     page.get_by_role("button", name="Reset scene", exact=True).click()
     ticks_later(studio, 15)
     time.sleep(0.5)  # the readout refreshes at view_hz
     state, force, height = readout(page)
-    assert (state, force, abs(height) <= 1) == ("intact", 0.0, True)
+    assert (state, force, abs(height) <= 1, peak(page)) == ("intact", 0.0, True, 0.0)
+    wait_until(lambda: all(rgb == IDLE_RGB for rgb in studio.ui.view.tip_rgb), what="markers grey again")
     assert studio.loop.mode == RETARGETING and studio.ui.grasp.value == 0.0

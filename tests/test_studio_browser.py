@@ -28,7 +28,7 @@ from app.studio import Config, Studio, StudioError, find_checkpoints, scene_kwar
 from app.telemetry import joint_paths, rrd_chunks, scalar_values
 from crp.checkpoint import untrained_checkpoint
 from hands.spec import get_hand
-from teleop.assist import CRP_CURRENT, RETARGETING, CRPAssist
+from teleop.assist import CRP_CURRENT, MODES, RETARGETING, CRPAssist
 
 CHROMIUM = "/usr/bin/chromium"
 # Screenshots go to tests/artifacts/ (git-ignored); `CAT_STUDIO_SCREENSHOTS=docs/img make test`
@@ -192,6 +192,69 @@ def test_slider_moves_the_sim_joint_target(page, studio):
     wait_until(lambda: studio.hand.read().q[j] > 0.5, what="sim joint moving")
 
 
+def press(page, key: str) -> None:
+    """A key press with nothing focused (the page's shortcuts ignore keys typed into a field)."""
+    page.evaluate("document.activeElement && document.activeElement.blur()")
+    page.keyboard.press(key)
+
+
+@pytest.mark.browser
+def test_keyboard_shortcuts_and_checkpoint_load_progress(page, studio, monkeypatch):
+    import app.ui
+
+    take_control(page, studio)
+    assert page.get_by_text("Space: Record / Stop").count() > 0  # listed in the panel
+    press(page, "Escape")
+    wait_until(lambda: studio.loop.last_record.held == "estop", what="Esc engages the E-stop")
+    press(page, "Escape")  # Esc never releases it
+    time.sleep(0.5)
+    assert studio.loop.estop
+    page.get_by_role("button", name="Release E-stop", exact=True).click()
+    wait_until(lambda: studio.loop.last_record.held == "", what="released by the button")
+    press(page, " ")
+    wait_until(lambda: studio.session.state == "recording", what="Space starts a take")
+    press(page, " ")
+    wait_until(lambda: studio.session.state == "stopped", what="Space stops it")
+    page.get_by_role("button", name="Discard", exact=True).click()
+    wait_until(lambda: studio.session.state == "idle", what="discarded")
+    # loading a checkpoint shows progress (a slow load made slower, so the page surely shows it)
+    real = app.ui.load_crp_assist
+
+    def slow_load(*args, **kwargs):
+        time.sleep(2.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(app.ui, "load_crp_assist", slow_load)
+    assert CRP_CURRENT not in studio.loop.available_modes()  # the first load of this module
+    press(page, str(1 + list(MODES).index(CRP_CURRENT)))
+    page.get_by_text("Loading leap_untrained_current.pt for CRP w/ current", exact=False).first.wait_for(
+        timeout=10000
+    )
+    assert studio.loop.mode == RETARGETING  # still loading
+    wait_until(lambda: studio.loop.mode == CRP_CURRENT, timeout=30, what="the digit switched the mode")
+    wait_until(lambda: page.get_by_text("Loading leap_untrained", exact=False).count() == 0, what="done")
+    press(page, "1")
+    wait_until(lambda: studio.loop.mode == RETARGETING, what="1: Retargeting")
+
+
+@pytest.mark.browser
+def test_live_plots_draw_and_toggle_and_latency_shows(page, studio):
+    take_control(page, studio)
+    plots = page.locator(".uplot canvas")
+    wait_until(lambda: plots.count() == len(studio.ui.plots.plots), what="one canvas per plot")
+    assert len(studio.ui.plots.plots) == len(studio.spec.fingers) + 3  # + current, force, deformation
+    assert page.get_by_text("Fingertip contact force (N), simulation ground truth").count() > 0
+    first = plots.first.evaluate("c => c.toDataURL()")
+    set_number(page, "grasp", 0.7)
+    wait_until(lambda: plots.first.evaluate("c => c.toDataURL()") != first, what="the plot redrawn")
+    wait_until(lambda: page.get_by_text("sliders / drags p50", exact=False).count() > 0, what="latency")
+    row(page, "Show plots").locator("input[type=checkbox]").click()
+    wait_until(lambda: page.locator(".uplot").count() == 0 and not studio.ui.feel.enabled, what="plots off")
+    row(page, "Show plots").locator("input[type=checkbox]").click()
+    wait_until(lambda: page.locator(".uplot").count() == len(studio.ui.plots.plots), what="plots on")
+    set_number(page, "grasp", 0.0)
+
+
 @pytest.mark.browser
 def test_loop_holds_30hz_with_crp_current_rerun_and_recording(page, studio):
     take_control(page, studio)
@@ -246,6 +309,21 @@ def test_mode_switch_during_motion_has_no_jump(page, studio):
     assert {CRP_CURRENT, RETARGETING} <= modes
     assert np.abs(np.diff(q, axis=0)).max() <= studio.spec.max_step_rad + 1e-9
     assert np.abs(np.diff(q, axis=0)).max() > 0.1  # it did move fast, right at the limit
+
+
+@pytest.mark.browser
+def test_an_assist_holding_against_the_command_is_shown(page, studio):
+    take_control(page, studio)
+    studio.loop.set_assist(CRP_CURRENT, CRPAssist(OffsetPolicy(), CRP_CURRENT))  # 0.3 rad past
+    set_number(page, "grasp", 0.2)
+    choose(page, "Assist", CRP_CURRENT)
+    wait_until(lambda: studio.loop.mode == CRP_CURRENT, what="CRP mode")
+    warning = page.get_by_text("ASSIST OVERRIDING YOUR COMMAND", exact=False)
+    wait_until(lambda: warning.count() > 0, timeout=15, what="the override warning")
+    assert page.locator("p", has_text="Assist vs command").first.inner_text().count("+0.") >= 3
+    assert any("the assist held the hand away from the command" in w for w in studio.loop.warnings)
+    choose(page, "Assist", RETARGETING)
+    wait_until(lambda: warning.count() == 0, timeout=15, what="the warning gone with the override")
 
 
 @pytest.mark.browser
