@@ -164,8 +164,14 @@ class LivePlots:
 
     def _on_toggle(self, event) -> None:
         # display only (not the hand): any client may switch the plots; they switch for all
-        on = bool(event.target.value)
+        if event.client_id is not None:
+            self.set_on(bool(event.target.value))
+
+    def set_on(self, on: bool) -> None:
+        """Plots (and the sink's buffering) on or off."""
         self.sink.set_enabled(on)
+        if self.toggle.value != on:
+            self.toggle.value = on
         for handle, _ in self.plots.values():
             handle.visible = on
 
