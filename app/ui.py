@@ -261,6 +261,7 @@ class StudioUI:
         self._shown_mode = loop.mode
         self._arrival: float | None = None  # the value callback running now: its message's arrival
         self._loading: tuple[str, str, float] | None = None  # (mode, checkpoint, since) while one loads
+        self._load_lock = threading.Lock()
         self._override_warned = False
         # what the hand feels (plots, override and object watches, fingertip markers): a cheap sink
         self.feel = FeelSink(self.spec, loop.cfg.hz, sim=loop.hand.sim is not None)
@@ -505,30 +506,74 @@ class StudioUI:
         if not self._controls(event):
             event.target.value = self.loop.mode
             return
+        self._wanted_mode = mode
         try:
             if mode not in self.loop.available_modes():
-                self._load(mode)
+                self._load_in_background(mode, switch=True)
+                return
             self.loop.set_mode(mode)
         except Exception as exc:
             self._warn(f"cannot switch to {mode!r}: {exc}")
             event.target.value = self.loop.mode
 
-    def _load(self, mode: str) -> None:
+    _wanted_mode: str | None = None  # the operator's latest Assist choice
+
+    def _checkpoint_path(self, mode: str) -> Path:
         dd = self.ckpt[mode]
         if dd.disabled or dd.value == NO_CHECKPOINT:
             raise RuntimeError(f"no checkpoint for {mode!r} ({self.spec.name})")
         path = self._ckpt_paths[mode].get(dd.value)
         if path is None:
             raise RuntimeError(f"checkpoint {dd.value!r} is not one of those listed for {mode!r}")
-        has_wrist = self.loop.hand.sim is not None  # the real hands here have no arm
-        self._loading = (mode, path.name, time.monotonic())
+        return path
+
+    def _begin_load(self, mode: str) -> Path:
+        path = self._checkpoint_path(mode)
+        with self._load_lock:
+            if self._loading is not None:
+                raise RuntimeError(f"still loading {self._loading[1]} for {self._loading[0]}")
+            self._loading = (mode, path.name, time.monotonic())
         self._show_loading()
-        try:
-            assist = load_crp_assist(path, mode, self.spec, has_wrist=has_wrist)
-        finally:
+        return path
+
+    def _end_load(self) -> None:
+        with self._load_lock:
             self._loading = None
-            self._show_loading()
-        self.loop.set_assist(mode, assist)
+        self._show_loading()
+
+    def _load(self, mode: str) -> None:
+        """Load `mode`'s chosen checkpoint and register it with the loop (seconds; the indicator shows)."""
+        path = self._begin_load(mode)
+        try:
+            self.loop.set_assist(mode, self._make_assist(path, mode))
+        finally:
+            self._end_load()
+
+    def _make_assist(self, path: Path, mode: str):
+        has_wrist = self.loop.hand.sim is not None  # the real hands here have no arm
+        return load_crp_assist(path, mode, self.spec, has_wrist=has_wrist)
+
+    def _load_in_background(self, mode: str, switch: bool) -> None:
+        """Load on a worker thread, so the value callbacks behind this one (sliders, the grasp)
+        are not held up for the seconds it takes; then switch to it if `switch` and it is still
+        the operator's latest choice. A failure is a warning, and the dropdown shows the mode
+        that runs."""
+        path = self._begin_load(mode)  # raises (synchronously) for no checkpoint or a load running
+
+        def work() -> None:
+            try:
+                self.loop.set_assist(mode, self._make_assist(path, mode))
+                if switch and self._wanted_mode == mode:
+                    self.loop.set_mode(mode)
+            except Exception as exc:
+                what = f"cannot switch to {mode!r}" if switch else f"checkpoint {path.name} for {mode!r}"
+                self._warn(f"{what}: failed to load: {exc}")
+                if switch and self._wanted_mode == mode:
+                    self.assist.value = self.loop.mode  # the dropdown shows what runs
+            finally:
+                self._end_load()
+
+        threading.Thread(target=work, name="studio-checkpoint-load", daemon=True).start()
 
     def _show_loading(self) -> None:
         """The Assist folder's loading indicator (callback thread at start / end, refresh thread between)."""
@@ -544,7 +589,7 @@ class StudioUI:
         if not self._controls(event):
             return
         try:
-            self._load(mode)
+            self._load_in_background(mode, switch=False)
         except Exception as exc:
             self._warn(f"checkpoint {event.target.value} for {mode!r} failed to load: {exc}")
 

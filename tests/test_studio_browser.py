@@ -221,7 +221,7 @@ def test_keyboard_shortcuts_and_checkpoint_load_progress(page, studio, monkeypat
     real = app.ui.load_crp_assist
 
     def slow_load(*args, **kwargs):
-        time.sleep(2.0)
+        time.sleep(4.0)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(app.ui, "load_crp_assist", slow_load)
@@ -230,7 +230,12 @@ def test_keyboard_shortcuts_and_checkpoint_load_progress(page, studio, monkeypat
     page.get_by_text("Loading leap_untrained_current.pt for CRP w/ current", exact=False).first.wait_for(
         timeout=10000
     )
-    assert studio.loop.mode == RETARGETING  # still loading
+    assert studio.loop.mode == RETARGETING  # still loading...
+    j = joint("ring_pip")  # ...and the sliders still drive the hand meanwhile
+    target = 0.9 if studio.loop.q_cmd[j] < 0.5 else 0.2
+    set_number(page, "ring_pip", target)
+    wait_until(lambda: abs(studio.loop.q_cmd[j] - target) < 1e-6, what="a slider during the load")
+    assert studio.ui._loading is not None and studio.loop.mode == RETARGETING
     wait_until(lambda: studio.loop.mode == CRP_CURRENT, timeout=30, what="the digit switched the mode")
     wait_until(lambda: page.get_by_text("Loading leap_untrained", exact=False).count() == 0, what="done")
     press(page, "1")
