@@ -165,9 +165,10 @@ def latency_summary(samples_ms: np.ndarray) -> str:
 
 def press_rgb(value: float, full_scale: float, levels: int = 8) -> tuple[int, int, int]:
     """Marker colour: grey at 0, red at `full_scale` and above, in `levels` steps (so a colour
-    only changes, and is only sent to the browser, when the press changes visibly)."""
+    only changes, and is only sent to the browser, when the press changes visibly). The square
+    root makes a light touch already plain to see."""
     if not np.isfinite(value) or full_scale <= 0:
         return IDLE_RGB
-    x = float(np.clip(abs(value) / full_scale, 0.0, 1.0))
-    x = round(x * levels) / levels
+    x = float(np.sqrt(np.clip(abs(value) / full_scale, 0.0, 1.0)))
+    x = np.ceil(x * levels) / levels if x > 0.02 else 0.0
     return tuple(int(round(a + x * (b - a))) for a, b in zip(IDLE_RGB, PRESS_RGB))

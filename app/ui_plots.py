@@ -132,15 +132,20 @@ class LivePlots:
                 "Blue: your command q_cmd; orange dashed: the target sent q_ref (the CRP under a CRP "
                 "mode): a gap between them is the assist overriding you; black: measured q."
             )
-            for f, (finger, _) in enumerate(spec.fingers):
+            for f, (finger, idx) in enumerate(spec.fingers):
                 cols = [("q_cmd", f), ("q_ref", f), ("q", f)]
+                # the finger's whole range, fixed: an auto-scaled axis blows a 1 mrad gap up to full height
+                y = (
+                    float(np.mean(np.asarray(spec.lower)[list(idx)])),
+                    float(np.mean(np.asarray(spec.upper)[list(idx)])),
+                )
                 series = (
                     x,
                     _series("q_cmd", CMD_RGB),
                     _series("q_ref sent", REF_RGB, dash=True),
                     _series("q", MEAS_RGB),
                 )
-                self._add(gui, f"{finger} (rad)", cols, series, empty)
+                self._add(gui, f"{finger} (rad)", cols, series, empty, y_range=y)
             cols = [("current", f) for f in range(len(spec.fingers))]
             series = (x, *(_series(n, FINGER_RGB[i % 6]) for i, (n, _) in enumerate(spec.fingers)))
             self._add(gui, f"Motor current ({spec.current_unit}, raw)", cols, series, empty)
@@ -151,12 +156,13 @@ class LivePlots:
                 series = (x, _series("set (mm)", "#d62728"), _series("contact (N)", "#555555"))
                 self._add(gui, f"Object deformation, {GROUND_TRUTH_LABEL}", cols, series, empty)
 
-    def _add(self, gui, title: str, cols, series, empty) -> None:
+    def _add(self, gui, title: str, cols, series, empty, y_range=None) -> None:
+        y = {"auto": True} if y_range is None else {"range": list(y_range)}
         handle = gui.add_uplot(
             data=tuple(empty for _ in range(len(cols) + 1)),
             series=series,
             title=title,
-            scales={"x": {"time": False}, "y": {"auto": True}},
+            scales={"x": {"time": False}, "y": y},
             legend={"show": True},
             aspect=2.5,
         )

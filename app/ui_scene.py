@@ -100,7 +100,7 @@ class SceneView:
         self.tip_markers: list = []
         self.tip_rgb: list[tuple[int, int, int]] = []
 
-    def add_tip_markers(self, sites, radius: float = 0.009) -> None:
+    def add_tip_markers(self, sites, radius: float = 0.011) -> None:
         """A sphere on each of `sites` (ids, one per finger), drawn over the hand (no depth test)."""
         self.tip_sites = np.asarray(sites)
         for i in range(len(self.tip_sites)):
