@@ -1,7 +1,7 @@
 """What the hand feels, as the studio shows it: pure logic, no GUI (tested on its own).
 
 - `Ring`: a bounded ring buffer of fixed-width rows (the live plots' last few seconds);
-- `finger_means`: (n,) joint values -> (n_fingers,) per-finger means;
+- `finger_means` / `finger_mean_matrix`: (n,) joint values -> (n_fingers,) per-finger means;
 - `OverrideWatch`: when, and by how much, the target sent departs from the operator's command
   for longer than a grace period (an assist holding the hand against the command);
 - `ObjectWatch`: one object's state from the simulation's ground truth (intact / deforming /
@@ -55,6 +55,14 @@ class Ring:
         return np.concatenate([self._buf[self._next :], self._buf[: self._next]])
 
 
+def finger_mean_matrix(fingers, n_joints: int) -> np.ndarray:
+    """(n_fingers, n_joints): `M @ values` is each finger's mean over its joints (`spec.fingers`)."""
+    m = np.zeros((len(fingers), n_joints))
+    for i, (_, idx) in enumerate(fingers):
+        m[i, list(idx)] = 1.0 / len(idx)
+    return m
+
+
 def finger_means(values: np.ndarray, fingers) -> np.ndarray:
     """(n_fingers,) mean of `values` (n,) over each finger's joints (`spec.fingers`)."""
     return np.array([float(np.mean(values[list(idx)])) for _, idx in fingers])
@@ -79,7 +87,7 @@ class OverrideWatch:
 
     def __init__(self, fingers, threshold_rad: float = OVERRIDE_RAD, hold_s: float = OVERRIDE_HOLD_S):
         self.names = [name for name, _ in fingers]
-        self.fingers = fingers
+        self._mean = finger_mean_matrix(fingers, 1 + max(j for _, idx in fingers for j in idx))
         self.threshold = float(threshold_rad)
         self.hold_s = float(hold_s)
         self.delta = np.zeros(len(self.names))  # rad, finger-mean q_ref - q_cmd of the last tick
@@ -89,7 +97,7 @@ class OverrideWatch:
     def update(self, wall: float, q_cmd: np.ndarray, q_ref: np.ndarray, held: str = "") -> None:
         """One tick: wall s (monotonic), q_cmd / q_ref (n,) rad, held: the loop's hold reason."""
         self._now = float(wall)
-        self.delta = finger_means(np.asarray(q_ref) - np.asarray(q_cmd), self.fingers)
+        self.delta = self._mean @ (np.asarray(q_ref) - np.asarray(q_cmd))
         for i, d in enumerate(self.delta):
             if held or abs(d) <= self.threshold:
                 self._since[i] = None

@@ -17,7 +17,7 @@ import threading
 
 import numpy as np
 
-from app.feel import ObjectWatch, OverrideWatch, Ring, finger_means
+from app.feel import ObjectWatch, OverrideWatch, Ring, finger_mean_matrix
 
 WINDOW_S = 5.0  # s of history shown
 PLOT_HZ = 10.0  # redraws per second (independent of the control rate)
@@ -42,6 +42,8 @@ class FeelSink:
         self.sim = sim
         self.fingers = spec.fingers
         self.nf = len(spec.fingers)
+        self._mean = finger_mean_matrix(spec.fingers, spec.n_joints)  # (nf, n)
+        self._tip_idx = [list(idx) for _, idx in spec.fingers]
         self.ring = Ring(int(window_s * hz) + 1, 1 + 5 * self.nf + 2)
         self.enabled = True
         self._lock = threading.Lock()  # ring: appended on the loop thread, copied on the UI thread
@@ -62,7 +64,7 @@ class FeelSink:
         else:
             forces = np.zeros(self.nf)
             frac = np.abs(current) / self._i_full
-            self.levels = np.clip([frac[list(idx)].max() for _, idx in self.fingers], 0.0, 1.0)
+            self.levels = np.clip([frac[idx].max() for idx in self._tip_idx], 0.0, 1.0)
         set_mm = obj_force = 0.0
         if record.objects:
             wrist_z = None if record.wrist_meas_pos is None else float(record.wrist_meas_pos[2])
@@ -73,17 +75,8 @@ class FeelSink:
             set_mm, obj_force = float(first["set_mm"]), float(first["force_n"])
         if not self.enabled:
             return
-        row = np.concatenate(
-            [
-                [record.wall],
-                finger_means(q_cmd, self.fingers),
-                finger_means(q_ref, self.fingers),
-                finger_means(np.asarray(record.state.q), self.fingers),
-                finger_means(current, self.fingers),
-                forces,
-                [set_mm, obj_force],
-            ]
-        )
+        means = self._mean @ np.stack([q_cmd, q_ref, np.asarray(record.state.q), current], axis=1)  # (nf, 4)
+        row = np.concatenate([[record.wall], means.T.ravel(), forces, [set_mm, obj_force]])
         with self._lock:
             self.ring.append(row)
 

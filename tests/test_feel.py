@@ -17,6 +17,7 @@ from app.feel import (
     ObjectWatch,
     OverrideWatch,
     Ring,
+    finger_mean_matrix,
     finger_means,
     latency_summary,
     press_rgb,
@@ -53,6 +54,7 @@ def test_finger_means(spec):
     means = finger_means(q, spec.fingers)
     assert means.shape == (len(spec.fingers),)
     assert means[0] == pytest.approx(np.mean(list(spec.fingers[0][1])))
+    np.testing.assert_allclose(finger_mean_matrix(spec.fingers, spec.n_joints) @ q, means)
 
 
 def test_override_needs_the_threshold_for_the_hold_time_and_ignores_held_ticks(spec):
