@@ -99,6 +99,8 @@ class Config:
     """also save each kept episode's telemetry as .rrd beside its HDF5 file (not with --rerun off)"""
     view_hz: float = 30.0
     """3D view and ghost update rate in the browser"""
+    live_plots: bool = True
+    """the live plots start on (the panel's "Show plots" switches them)"""
     keypoint_port: int = 0
     """WebSocket port for the keypoint stream on 127.0.0.1 (0: off)"""
     seed: int = 0
@@ -345,6 +347,7 @@ class Studio:
             site_ids=sites,
             wrist_target=wrist,
             view_hz=cfg.view_hz,
+            live_plots=cfg.live_plots,
             recordings_root=Path(cfg.out),
             token_check=self.access.token_matches if self.token is not None else None,
             access_summary=self.access_summary,

@@ -54,6 +54,7 @@ class UIContext:
     site_ids: np.ndarray | None = None
     wrist_target: tuple[np.ndarray, np.ndarray] | None = None
     view_hz: float = 30.0
+    live_plots: bool = True  # the plots start on
     recordings_root: Path | None = None  # the browser's output folder stays inside (None: session.out_dir)
     token_check: object | None = None  # typed text -> bool (Access.token_matches); None: no token
     access_summary: object | None = None  # () -> str: what the sockets require and expose (status panel)
@@ -218,10 +219,12 @@ if (!window.__catKeys) { window.__catKeys = true;
     if (!box) return;
     e.preventDefault();
     box.click();
-    setTimeout(() => {
+    let tries = 0;  // the options render a moment later (longer on a busy machine): wait up to 3 s
+    const pick = () => {
       const opt = [...document.querySelectorAll('[role=option]')].find(o => o.innerText.trim() === modes[i]);
-      if (opt) { opt.click(); } else { box.click(); }
-    }, 50);
+      if (opt) { opt.click(); } else if (++tries < 60) { setTimeout(pick, 50); } else { box.click(); }
+    };
+    setTimeout(pick, 0);
   }, true);
 }
 """
@@ -336,6 +339,7 @@ class StudioUI:
             self.assist_note = gui.add_markdown("\n\n".join(reasons))
         # right under the Assist control: what the assist does to the command, and what the hand feels
         self.plots = LivePlots(gui, self.feel, spec)
+        self.plots.set_on(self.ctx.live_plots)
         with gui.add_folder("Legend and shortcuts", expand_by_default=False):
             self.legend = gui.add_html(f'<div style="font-size:0.85em">{LEGEND}</div>')
             self.shortcuts = gui.add_html(shortcuts_html())

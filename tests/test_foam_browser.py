@@ -43,6 +43,7 @@ def studio(tmp_path_factory):
         out=tmp_path_factory.mktemp("recordings"),
         view_hz=10.0,
         open_browser=False,
+        live_plots=False,  # the plots' canvases cost the software-rendering browser; tested elsewhere
     )
     st = Studio(cfg).start()
     yield st

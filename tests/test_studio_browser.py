@@ -90,6 +90,7 @@ def studio(tmp_path_factory):
         out=out,
         checkpoints=ckpts,
         view_hz=15.0,  # software WebGL in the test browser competes with the loop for the CPU
+        live_plots=False,  # as much again for the plots' canvases: on only where a test needs them
     )
     hand, scene = make_hand_and_scene()
     st = Studio(cfg, hand=hand, scene=scene).start()
@@ -205,46 +206,55 @@ def test_keyboard_shortcuts_and_checkpoint_load_progress(page, studio, monkeypat
     take_control(page, studio)
     assert page.get_by_text("Space: Record / Stop").count() > 0  # listed in the panel
     press(page, "Escape")
-    wait_until(lambda: studio.loop.last_record.held == "estop", what="Esc engages the E-stop")
+    wait_until(lambda: studio.loop.last_record.held == "estop", timeout=30, what="Esc engages the E-stop")
     press(page, "Escape")  # Esc never releases it
     time.sleep(0.5)
     assert studio.loop.estop
     page.get_by_role("button", name="Release E-stop", exact=True).click()
-    wait_until(lambda: studio.loop.last_record.held == "", what="released by the button")
+    wait_until(lambda: studio.loop.last_record.held == "", timeout=30, what="released by the button")
     press(page, " ")
-    wait_until(lambda: studio.session.state == "recording", what="Space starts a take")
+    wait_until(lambda: studio.session.state == "recording", timeout=30, what="Space starts a take")
     press(page, " ")
-    wait_until(lambda: studio.session.state == "stopped", what="Space stops it")
+    wait_until(lambda: studio.session.state == "stopped", timeout=30, what="Space stops it")
     page.get_by_role("button", name="Discard", exact=True).click()
     wait_until(lambda: studio.session.state == "idle", what="discarded")
     # loading a checkpoint shows progress (a slow load made slower, so the page surely shows it)
     real = app.ui.load_crp_assist
 
+    release = threading.Event()
+
     def slow_load(*args, **kwargs):
-        time.sleep(4.0)
+        release.wait(30.0)  # until the test has seen the indicator and moved a slider
         return real(*args, **kwargs)
 
     monkeypatch.setattr(app.ui, "load_crp_assist", slow_load)
     assert CRP_CURRENT not in studio.loop.available_modes()  # the first load of this module
     press(page, str(1 + list(MODES).index(CRP_CURRENT)))
     page.get_by_text("Loading leap_untrained_current.pt for CRP w/ current", exact=False).first.wait_for(
-        timeout=10000
+        timeout=30000
     )
     assert studio.loop.mode == RETARGETING  # still loading...
     j = joint("ring_pip")  # ...and the sliders still drive the hand meanwhile
     target = 0.9 if studio.loop.q_cmd[j] < 0.5 else 0.2
     set_number(page, "ring_pip", target)
-    wait_until(lambda: abs(studio.loop.q_cmd[j] - target) < 1e-6, what="a slider during the load")
+    wait_until(lambda: abs(studio.loop.q_cmd[j] - target) < 1e-6, timeout=30, what="a slider during the load")
     assert studio.ui._loading is not None and studio.loop.mode == RETARGETING
+    release.set()
     wait_until(lambda: studio.loop.mode == CRP_CURRENT, timeout=30, what="the digit switched the mode")
-    wait_until(lambda: page.get_by_text("Loading leap_untrained", exact=False).count() == 0, what="done")
+    wait_until(
+        lambda: page.get_by_text("Loading leap_untrained", exact=False).count() == 0, timeout=30, what="done"
+    )
     press(page, "1")
-    wait_until(lambda: studio.loop.mode == RETARGETING, what="1: Retargeting")
+    wait_until(lambda: studio.loop.mode == RETARGETING, timeout=30, what="1: Retargeting")
 
 
 @pytest.mark.browser
 def test_live_plots_draw_and_toggle_and_latency_shows(page, studio):
     take_control(page, studio)
+    assert (
+        page.locator(".uplot").count() == 0 and not studio.ui.feel.enabled
+    )  # the fixture's live_plots=False
+    row(page, "Show plots").locator("input[type=checkbox]").click()
     plots = page.locator(".uplot canvas")
     wait_until(lambda: plots.count() == len(studio.ui.plots.plots), what="one canvas per plot")
     assert len(studio.ui.plots.plots) == len(studio.spec.fingers) + 3  # + current, force, deformation
@@ -255,8 +265,6 @@ def test_live_plots_draw_and_toggle_and_latency_shows(page, studio):
     wait_until(lambda: page.get_by_text("sliders / drags p50", exact=False).count() > 0, what="latency")
     row(page, "Show plots").locator("input[type=checkbox]").click()
     wait_until(lambda: page.locator(".uplot").count() == 0 and not studio.ui.feel.enabled, what="plots off")
-    row(page, "Show plots").locator("input[type=checkbox]").click()
-    wait_until(lambda: page.locator(".uplot").count() == len(studio.ui.plots.plots), what="plots on")
     set_number(page, "grasp", 0.0)
 
 
