@@ -106,7 +106,12 @@ class SceneView:
         for i in range(len(self.tip_sites)):
             self.tip_markers.append(
                 self.server.scene.add_icosphere(
-                    f"/tips/tip{i}", radius=radius, color=IDLE_RGB, opacity=0.85, cast_shadow=False
+                    f"/tips/tip{i}",
+                    radius=radius,
+                    color=IDLE_RGB,
+                    subdivisions=2,
+                    opacity=0.85,
+                    cast_shadow=False,
                 )
             )
             self.tip_rgb.append(IDLE_RGB)

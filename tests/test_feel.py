@@ -23,7 +23,8 @@ from app.feel import (
     press_rgb,
 )
 from app.loop import TickRecord
-from app.ui import ground_truth_summary, latency_line, override_summary, shortcuts_html
+from app.ui import ground_truth_summary, latency_line, override_summary
+from app.ui_help import shortcuts_html
 from app.ui_plots import FORCE_FULL_N, FeelSink
 from hands.base import HandState
 from hands.spec import get_hand
