@@ -274,7 +274,7 @@ class StudioUI:
             ]
             self.assist_note = gui.add_markdown("\n\n".join(reasons))
         # right under the Assist control: what the assist does to the command, and what the hand feels
-        self.plots = LivePlots(gui, self.feel, spec)
+        self.plots = LivePlots(gui, self.feel, spec, refresh_hz=self.ctx.view_hz)
         self.plots.set_on(self.ctx.live_plots)
         with gui.add_folder("Legend and shortcuts", expand_by_default=False):
             self.legend = gui.add_html(f'<div style="font-size:0.85em">{LEGEND}</div>')

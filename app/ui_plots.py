@@ -109,11 +109,14 @@ def _series(label: str, rgb: str, dash: bool = False) -> dict:
 class LivePlots:
     """The plots folder: a toggle and one uPlot per quantity, redrawn from `sink` at `PLOT_HZ`."""
 
-    def __init__(self, gui, sink: FeelSink, spec, order: float | None = None):
+    def __init__(self, gui, sink: FeelSink, spec, refresh_hz: float = 30.0, order: float | None = None):
         self.sink = sink
         self.spec = spec
-        self.redraws = 0
+        self.refresh_hz = float(refresh_hz)  # how often `refresh` is called
+        self.redraws = 0  # completed rounds (every plot redrawn once)
         self._last = 0.0
+        self._round: list = []  # plots still to redraw in this round
+        self._rows = np.zeros((0, 1))
         x = {"label": "s"}
         empty = np.zeros(2)
         self.plots: dict[str, tuple[object, list]] = {}  # name -> (handle, [(what, finger)])
@@ -175,15 +178,24 @@ class LivePlots:
             handle.visible = on
 
     def refresh(self, now: float) -> bool:
-        """Redraw if a plot period has passed since the last one (now: s, monotonic). True if drawn."""
-        if not self.sink.enabled or now - self._last < 1.0 / PLOT_HZ:
+        """Called at `refresh_hz` (now: s, monotonic): every 1 / PLOT_HZ s a round redraws each plot
+        once from one copy of the ring, spread over the calls of that period (a plot update holds
+        the GIL ~0.5 ms; all of them at once would stall the control loop's thread for a few ms).
+        True if it drew something."""
+        if not self.sink.enabled:
             return False
-        self._last = now
-        rows = self.sink.window()
-        if len(rows) < 2:
+        if now - self._last >= 1.0 / PLOT_HZ:
+            rows = self.sink.window()
+            if len(rows) >= 2:
+                self._last, self._rows, self._round = now, rows, list(self.plots.values())
+        if not self._round:
             return False
+        per_call = max(1, int(np.ceil(len(self.plots) * PLOT_HZ / self.refresh_hz)))
+        rows = self._rows
         t = rows[:, 0] - rows[-1, 0]  # s before the newest tick
-        for handle, cols in self.plots.values():
+        for handle, cols in self._round[:per_call]:
             handle.data = (t, *(self.sink.column(rows, what, f) for what, f in cols))
-        self.redraws += 1
+        del self._round[:per_call]
+        if not self._round:
+            self.redraws += 1
         return True

@@ -198,3 +198,54 @@ def test_shortcut_script_lists_every_mode_in_order():
     for i, mode in enumerate(MODES):
         assert f"<b>{i + 1}</b>: Assist: {mode}" in html
     assert "onerror=" in html and "E-STOP" in html and "<script" not in html
+
+
+class FakeGui:
+    """Just enough of viser's GUI API for LivePlots: handles are plain namespaces."""
+
+    def __init__(self):
+        self.plots = []
+
+    def add_folder(self, *args, **kwargs):
+        import contextlib
+
+        return contextlib.nullcontext()
+
+    def add_checkbox(self, label, initial_value):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(value=initial_value, on_update=lambda cb: None)
+
+    def add_markdown(self, content):
+        return None
+
+    def add_uplot(self, data, **kwargs):
+        from types import SimpleNamespace
+
+        handle = SimpleNamespace(data=data, visible=True, updates=0, **kwargs)
+        self.plots.append(handle)
+        return handle
+
+
+def test_live_plots_spread_a_round_over_the_refresh_calls(spec):
+    from app.ui_plots import PLOT_HZ, LivePlots
+
+    sink = FeelSink(spec, hz=30.0, sim=True)
+    plots = LivePlots(FakeGui(), sink, spec, refresh_hz=30.0)
+    assert len(plots.plots) == len(spec.fingers) + 3
+    n = spec.n_joints
+    for k in range(10):
+        sink(record(spec, k, np.zeros(n), np.full(n, 0.1 * k), forces=np.zeros(len(spec.fingers))))
+    drawn = []
+    for i in range(3):  # 7 plots at 10 Hz from 30 calls/s: 3 + 3 + 1
+        before = [h.data for h, _ in plots.plots.values()]
+        assert plots.refresh(1.0 + i / 30)
+        drawn.append(sum(h.data is not b for (h, _), b in zip(plots.plots.values(), before)))
+    assert drawn == [3, 3, 1] and plots.redraws == 1
+    assert not plots.refresh(1.0 + 3 / 30 - 1e-3)  # the round is done; the next starts 1 / PLOT_HZ later
+    assert plots.refresh(1.0 + 1 / PLOT_HZ)
+    index = next(iter(plots.plots.values()))[0]
+    np.testing.assert_allclose(index.data[0], (np.arange(10) - 9) / 30)  # s before the newest tick
+    np.testing.assert_allclose(index.data[2], 0.1 * np.arange(10))  # q_ref, finger mean
+    plots.set_on(False)
+    assert not plots.refresh(5.0) and all(not h.visible for h, _ in plots.plots.values())
