@@ -10,6 +10,10 @@ Figures:
 - `plots_on_ui_stage_ms_p50`, `plots_off_ui_stage_ms_p50`: the UI sinks' share of it (the plot
   sink's row copy is in it when on);
 - `plots_redraws_per_s`: the plots' redraw rate while on (goal: `app.ui_plots.PLOT_HZ`).
+
+On a shared 2-core machine the on / off difference of the tick figures moves from run to run by
+more than the plots cost (four runs gave -0.3 to +4.7 ms at p50, -3.7 to +9.4 ms at p99); the
+ui-stage figures (the sink's own copy, ~0.1 ms a tick) are the steadier ones.
 """
 
 from __future__ import annotations
