@@ -18,9 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from app.feel import INTACT, ObjectWatch, latency_summary
 from app.loop import ControlLoop, TickRecord
 from app.security import OutsideRootError, inside_root
 from app.ui_control import ControlPanel, Handoff
+from app.ui_help import LEGEND, shortcuts_html
+from app.ui_plots import FeelSink, LivePlots
 from app.ui_record import IDLE, RECORDING, STOPPED, RecordingSession
 from app.ui_scene import SceneView, SimSnapshot
 from crp.errors import EpisodeError
@@ -50,6 +53,7 @@ class UIContext:
     site_ids: np.ndarray | None = None
     wrist_target: tuple[np.ndarray, np.ndarray] | None = None
     view_hz: float = 30.0
+    live_plots: bool = True  # the plots start on
     recordings_root: Path | None = None  # the browser's output folder stays inside (None: session.out_dir)
     token_check: object | None = None  # typed text -> bool (Access.token_matches); None: no token
     access_summary: object | None = None  # () -> str: what the sockets require and expose (status panel)
@@ -127,10 +131,11 @@ def keypoint_summary(server, loop_stats) -> str:
 GROUND_TRUTH_TITLE = "Simulation ground truth"
 
 
-def ground_truth_summary(record, spec: HandSpec) -> str:
-    """The sim-only readout: fingertip contact forces and each object's deformation state, from a
-    tick record (`forces`, `objects`), as markdown; "" on a real hand. Display only: no model and
-    no operator sees these."""
+def ground_truth_summary(record, spec: HandSpec, states: dict[str, tuple[str, str]] | None = None) -> str:
+    """The sim-only readout: fingertip contact forces and each object's state, from a tick record
+    (`forces`, `objects`), as markdown; "" on a real hand. Display only: no model and no operator
+    sees these. states: {object: (state, motion)} from `app.feel.ObjectWatch` (FeelSink.object_states);
+    an object not in it reads DEFORMED or intact from its own flag."""
     if record is None or (record.forces is None and not record.objects):
         return ""
     lines = [f"**{GROUND_TRUTH_TITLE}** (not seen by any model)"]
@@ -138,11 +143,41 @@ def ground_truth_summary(record, spec: HandSpec) -> str:
         tips = " · ".join(f"{finger} {f:.2f}" for (finger, _), f in zip(spec.fingers, record.forces))
         lines.append(f"Fingertip force (N): {tips}")
     for name, o in (record.objects or {}).items():
-        state = "**DEFORMED**" if o["deformed"] else "intact"
-        state += f" ({o['set_mm']:.1f} mm set)"
-        height = f" · height {o['lift_mm']:.0f} mm" if "lift_mm" in o else ""
-        lines.append(f"{name}: {state} · contact {o['force_n']:.2f} N{height}")
+        state, motion = (states or {}).get(name) or (ObjectWatch.state(o), "")
+        text = f"**{state}**" if state != INTACT else state
+        text += f" ({o['set_mm']:.1f} mm set) · contact {o['force_n']:.2f} N"
+        if "lift_mm" in o:
+            text += f" · height {o['lift_mm']:.0f} mm"
+        if "peak_force_n" in o:
+            text += f" · peak {o['peak_force_n']:.2f} N"
+        if motion:
+            text += f" · **{motion}**"
+        lines.append(f"{name}: {text}")
     return "\n\n".join(lines)
+
+
+OVERRIDE_TITLE = "ASSIST OVERRIDING YOUR COMMAND"
+
+
+def override_summary(feel: FeelSink) -> tuple[str, str]:
+    """(per-finger q_ref - q_cmd line, the fingers overridden past the hold time or "")."""
+    w = feel.overrides
+    per = " · ".join(f"{n} {d:+.2f}" for n, d in zip(w.names, w.delta))
+    line = f"**Assist vs command** (q_ref - q_cmd, rad, + = more closed than commanded): {per}"
+    active = w.active()
+    if not active:
+        return line, ""
+    return line, ", ".join(f"{o.finger} {o.delta_rad:+.2f} rad for {o.seconds:.1f} s" for o in active)
+
+
+def latency_line(samples: dict[str, np.ndarray]) -> str:
+    """Input-to-command latency (arrival -> command sent) per input, or "" before any."""
+    parts = []
+    for key, label in (("ui", "sliders / drags"), ("stream", "keypoints")):
+        text = latency_summary(samples.get(key, np.zeros(0)))
+        if text:
+            parts.append(f"{label} {text}")
+    return f"**Input → command:** {' · '.join(parts)}" if parts else ""
 
 
 class StudioUI:
@@ -164,7 +199,16 @@ class StudioUI:
         # sent (captured on viser's event loop before the refresh thread can overwrite the handle).
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="studio-ui-cb")
         self._shown_mode = loop.mode
+        self._arrival: float | None = None  # the value callback running now: its message's arrival
+        self._loading: tuple[str, str, float] | None = None  # (mode, checkpoint, since) while one loads
+        self._load_lock = threading.Lock()
+        self._override_warned = False
+        # what the hand feels (plots, override and object watches, fingertip markers): a cheap sink
+        self.feel = FeelSink(self.spec, loop.cfg.hz, sim=loop.hand.sim is not None)
+        loop.sinks.append(self.feel)
         self.view = SceneView(server, ctx.model, ctx.qpos_idx)
+        if ctx.site_ids is not None:
+            self.view.add_tip_markers(ctx.site_ids)
         self._aim_camera()
         self._build()
         server.on_client_connect(self.control.connect)
@@ -206,9 +250,13 @@ class StudioUI:
         self.status = gui.add_markdown("starting...", order=-97)
         # sim only: what the simulation knows and no model sees (contact forces, deformation)
         self.truth = gui.add_markdown("", order=-96.5, visible=self.loop.hand.sim is not None)
+        self.override = gui.add_markdown("", order=-96.4)
         with gui.add_folder("Assist"):
             self.assist = gui.add_dropdown("Assist", MODES, initial_value=RETARGETING)
             self._on_value(self.assist, self._on_assist)
+            # shown while a checkpoint loads (seconds: torch, the model, its first call)
+            self.loading_bar = gui.add_progress_bar(100.0, animated=True, visible=False)
+            self.loading_md = gui.add_markdown("", visible=False)
             self.ckpt: dict[str, object] = {}
             self._ckpt_paths: dict[str, dict[str, Path]] = {}  # mode -> shown name -> file
             for mode in MODE_USES_CURRENT:
@@ -226,6 +274,12 @@ class StudioUI:
                 if not self.ctx.checkpoints.get(m)
             ]
             self.assist_note = gui.add_markdown("\n\n".join(reasons))
+        # right under the Assist control: what the assist does to the command, and what the hand feels
+        self.plots = LivePlots(gui, self.feel, spec, refresh_hz=self.ctx.view_hz)
+        self.plots.set_on(self.ctx.live_plots)
+        with gui.add_folder("Legend and shortcuts", expand_by_default=False):
+            self.legend = gui.add_html(f'<div style="font-size:0.85em">{LEGEND}</div>')
+            self.shortcuts = gui.add_html(shortcuts_html())
         with gui.add_folder("Recording"):
             self.record = gui.add_button("Record", icon=None)
             self.record.on_click(self._on_record)
@@ -328,8 +382,13 @@ class StudioUI:
         """Call `fn(event, value)` on update, `value` being what the client sent."""
 
         async def cb(event) -> None:
-            value = event.target.value
-            fut = asyncio.get_running_loop().run_in_executor(self._executor, fn, event, value)
+            value, arrival = event.target.value, self.loop.clock()
+
+            def run() -> None:
+                self._arrival = arrival  # only this executor's one thread reads it
+                fn(event, value)
+
+            fut = asyncio.get_running_loop().run_in_executor(self._executor, run)
             fut.add_done_callback(self._report)
 
         handle.on_update(cb)
@@ -362,7 +421,7 @@ class StudioUI:
             return
         q = self.loop.q_cmd
         q[j] = float(value)
-        self.loop.set_command(q, source="ui")
+        self.loop.set_command(q, source="ui", arrival=self._arrival)
 
     def _on_grasp(self, event, value) -> None:
         if event.client_id is None:
@@ -374,7 +433,7 @@ class StudioUI:
         self._grasp_value = g
         lo, hi = self._grasp_poses
         q = lo + g * (hi - lo)
-        self.loop.set_command(q, source="ui")
+        self.loop.set_command(q, source="ui", arrival=self._arrival)
         self._sync_sliders(q)
 
     _grasp_value = 0.0
@@ -391,23 +450,82 @@ class StudioUI:
         if not self._controls(event):
             event.target.value = self.loop.mode
             return
+        self._wanted_mode = mode
         try:
             if mode not in self.loop.available_modes():
-                self._load(mode)
+                self._load_in_background(mode, switch=True)
+                return
             self.loop.set_mode(mode)
         except Exception as exc:
             self._warn(f"cannot switch to {mode!r}: {exc}")
             event.target.value = self.loop.mode
 
-    def _load(self, mode: str) -> None:
+    _wanted_mode: str | None = None  # the operator's latest Assist choice
+
+    def _checkpoint_path(self, mode: str) -> Path:
         dd = self.ckpt[mode]
         if dd.disabled or dd.value == NO_CHECKPOINT:
             raise RuntimeError(f"no checkpoint for {mode!r} ({self.spec.name})")
         path = self._ckpt_paths[mode].get(dd.value)
         if path is None:
             raise RuntimeError(f"checkpoint {dd.value!r} is not one of those listed for {mode!r}")
+        return path
+
+    def _begin_load(self, mode: str) -> Path:
+        path = self._checkpoint_path(mode)
+        with self._load_lock:
+            if self._loading is not None:
+                raise RuntimeError(f"still loading {self._loading[1]} for {self._loading[0]}")
+            self._loading = (mode, path.name, time.monotonic())
+        self._show_loading()
+        return path
+
+    def _end_load(self) -> None:
+        with self._load_lock:
+            self._loading = None
+        self._show_loading()
+
+    def _load(self, mode: str) -> None:
+        """Load `mode`'s chosen checkpoint and register it with the loop (seconds; the indicator shows)."""
+        path = self._begin_load(mode)
+        try:
+            self.loop.set_assist(mode, self._make_assist(path, mode))
+        finally:
+            self._end_load()
+
+    def _make_assist(self, path: Path, mode: str):
         has_wrist = self.loop.hand.sim is not None  # the real hands here have no arm
-        self.loop.set_assist(mode, load_crp_assist(path, mode, self.spec, has_wrist=has_wrist))
+        return load_crp_assist(path, mode, self.spec, has_wrist=has_wrist)
+
+    def _load_in_background(self, mode: str, switch: bool) -> None:
+        """Load on a worker thread, so the value callbacks behind this one (sliders, the grasp)
+        are not held up for the seconds it takes; then switch to it if `switch` and it is still
+        the operator's latest choice. A failure is a warning, and the dropdown shows the mode
+        that runs."""
+        path = self._begin_load(mode)  # raises (synchronously) for no checkpoint or a load running
+
+        def work() -> None:
+            try:
+                self.loop.set_assist(mode, self._make_assist(path, mode))
+                if switch and self._wanted_mode == mode:
+                    self.loop.set_mode(mode)
+            except Exception as exc:
+                what = f"cannot switch to {mode!r}" if switch else f"checkpoint {path.name} for {mode!r}"
+                self._warn(f"{what}: failed to load: {exc}")
+                if switch and self._wanted_mode == mode:
+                    self.assist.value = self.loop.mode  # the dropdown shows what runs
+            finally:
+                self._end_load()
+
+        threading.Thread(target=work, name="studio-checkpoint-load", daemon=True).start()
+
+    def _show_loading(self) -> None:
+        """The Assist folder's loading indicator (callback thread at start / end, refresh thread between)."""
+        loading = self._loading
+        if loading is not None:
+            mode, name, since = loading
+            self.loading_md.content = f"**Loading {name} for {mode}...** {time.monotonic() - since:.0f} s"
+        self.loading_bar.visible = self.loading_md.visible = loading is not None
 
     def _on_checkpoint(self, event, mode: str) -> None:
         if event.client_id is None:
@@ -415,7 +533,7 @@ class StudioUI:
         if not self._controls(event):
             return
         try:
-            self._load(mode)
+            self._load_in_background(mode, switch=False)
         except Exception as exc:
             self._warn(f"checkpoint {event.target.value} for {mode!r} failed to load: {exc}")
 
@@ -503,6 +621,7 @@ class StudioUI:
             event.target.position = tip  # a viewer's drag snaps back to the controller's command
             return
         try:
+            arrival = self.loop.clock()
             q_now = self.loop.q_cmd
             # both from an FK of q_now itself (SceneView locks its scratch data; a ghost never leaks in)
             world = self.view.site_positions(snap, self.ctx.site_ids, q_now)
@@ -512,7 +631,7 @@ class StudioUI:
             weights = np.zeros(len(world))
             weights[i] = 1.0
             q = self.ctx.ik.solve(targets, q_init=q_now, weights=weights)
-            self.loop.set_command(q, source="ui")
+            self.loop.set_command(q, source="ui", arrival=arrival)
             self._sync_sliders(q)
         except Exception as exc:
             self._warn(f"fingertip target: {exc}")
@@ -631,6 +750,8 @@ class StudioUI:
             try:
                 if snap is not None:
                     self.view.update(snap)
+                    self.view.set_tip_colors(self.feel.levels)
+                self.plots.refresh(t0)
                 if t0 - last_status > 0.25:
                     last_status = t0
                     self.control.refresh()  # lapse hand-over requests nobody answered
@@ -664,11 +785,28 @@ class StudioUI:
         keypoints = keypoint_summary(self.ctx.keypoints, stats)
         if keypoints:
             lines.insert(-1, f"**Keypoints:** {keypoints}")
+        latency = latency_line(loop.latency_samples())
+        if latency:
+            lines.insert(3, latency)
+        if self._loading is not None:
+            mode, name, since = self._loading
+            lines.insert(2, f"**Loading {name} for {mode}...** ({time.monotonic() - since:.0f} s)")
+            self._show_loading()
+        per_finger, overriding = override_summary(self.feel)
+        if overriding:
+            lines.insert(2, f"**{OVERRIDE_TITLE}:** {overriding}")
+            if not self._override_warned:  # once per override episode, into the warnings and the log
+                self._override_warned = True
+                self.loop.warn(f"the assist held the hand away from the command: {overriding}")
+        else:
+            self._override_warned = False
         if loop.error is not None:
             lines.insert(0, f"**LOOP STOPPED: {loop.error}**")
         self.status.content = "\n\n".join(lines)
+        self.override.content = per_finger
         if self.truth.visible:
-            self.truth.content = ground_truth_summary(loop.last_record, self.spec)
+            states = dict(self.feel.object_states)
+            self.truth.content = ground_truth_summary(loop.last_record, self.spec, states)
         if loop.mode != self._shown_mode:  # the loop switched (a request, or a fallback after an error)
             self._shown_mode = loop.mode
             self.assist.value = loop.mode
@@ -703,6 +841,8 @@ class StudioUI:
             self.retrain_use.visible = True
 
     def close(self) -> None:
+        if self.feel in self.loop.sinks:
+            self.loop.sinks.remove(self.feel)
         self._stop.set()
         self._thread.join(2.0)
         self._executor.shutdown(wait=False, cancel_futures=True)
