@@ -32,6 +32,9 @@ from scenes.operators import min_jerk
 from teleop.assist import MODE_USES_CURRENT, MODES, RETARGETING, load_crp_assist
 
 NO_CHECKPOINT = "(none found)"
+# s after engaging the E-stop during which its button does not release it: the E-STOP key (Esc) and
+# a double click can reach the button again before its label reads "Release E-stop"
+ESTOP_RELEASE_GUARD_S = 1.0
 OUTCOMES = ("unmarked", "success", "failure")
 
 
@@ -193,6 +196,7 @@ class StudioUI:
         self.control = ControlPanel(self.handoff)
         self.recordings_root = Path(ctx.recordings_root or ctx.session.out_dir).resolve()
         self._stop = threading.Event()
+        self._estop_at = -float("inf")  # monotonic s when the E-stop button last engaged it
         self._dragging = False
         self._retrain_offer: Path | None = None
         # Value callbacks run here, one at a time and in arrival order, with the value the client
@@ -543,6 +547,10 @@ class StudioUI:
         engaged = self.loop.estop
         if engaged and not self._controls(event):
             return  # anyone may stop the hand; only the controller releases it
+        if engaged and time.monotonic() - self._estop_at < ESTOP_RELEASE_GUARD_S:
+            return  # a double press (or Esc pressed again before the label changed) does not release
+        if not engaged:
+            self._estop_at = time.monotonic()
         self.loop.set_estop(not engaged)
         self.estop.label = "Release E-stop" if not engaged else "E-STOP"
 

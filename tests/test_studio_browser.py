@@ -26,6 +26,7 @@ import pytest
 
 from app.studio import Config, Studio, StudioError, find_checkpoints, scene_kwargs
 from app.telemetry import joint_paths, rrd_chunks, scalar_values
+from app.ui import ESTOP_RELEASE_GUARD_S
 from crp.checkpoint import untrained_checkpoint
 from hands.spec import get_hand
 from teleop.assist import CRP_CURRENT, MODES, RETARGETING, CRPAssist
@@ -210,6 +211,7 @@ def test_keyboard_shortcuts_and_checkpoint_load_progress(page, studio, monkeypat
     press(page, "Escape")  # Esc never releases it
     time.sleep(0.5)
     assert studio.loop.estop
+    time.sleep(ESTOP_RELEASE_GUARD_S)  # a press right after engaging does not release
     page.get_by_role("button", name="Release E-stop", exact=True).click()
     wait_until(lambda: studio.loop.last_record.held == "", timeout=30, what="released by the button")
     press(page, " ")
@@ -488,6 +490,7 @@ def test_mode_without_checkpoint_is_refused_visibly_and_estop_freezes(page, stud
     )
     time.sleep(0.5)
     np.testing.assert_array_equal(studio.loop.q_sent, frozen)  # the command moved, the hand did not
+    time.sleep(ESTOP_RELEASE_GUARD_S)  # past the guard against a double press
     page.get_by_role("button", name="Release E-stop", exact=True).click()
     wait_until(lambda: studio.loop.last_record.held == "", what="E-stop released")
     # the grasp 0.9 typed while stopped is dropped: the command restarts from where the hand is
