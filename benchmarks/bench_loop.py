@@ -52,21 +52,28 @@ def _motion(loop, spec, k: int) -> None:
     loop.set_command(lo + g * (hi - lo))
 
 
-def run() -> dict:
+def _studio(tmp: Path, **extra):
+    """The benchmarks' studio: sim LEAP in the default scene, Rerun saved to a file in `tmp`, no
+    shipped checkpoints (the caller loads its own), UI on a free port."""
     from app.studio import Config, Studio
+
+    cfg = Config(
+        rerun="save",
+        rerun_path=tmp / "live.rrd",
+        http_port=_free_port(),
+        out=tmp / "recordings",
+        checkpoints=tmp / "none",
+        **extra,
+    )
+    return Studio(cfg).start()
+
+
+def run() -> dict:
     from teleop.assist import CRP_CURRENT, load_crp_assist
 
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        cfg = Config(
-            rerun="save",
-            rerun_path=tmp / "live.rrd",
-            http_port=_free_port(),
-            out=tmp / "recordings",
-            checkpoints=tmp / "none",
-            episode_rrd=True,
-        )
-        studio = Studio(cfg).start()
+        studio = _studio(tmp, episode_rrd=True)
         try:
             spec = studio.spec
             ckpt, ckpt_name = _checkpoint(spec, tmp)

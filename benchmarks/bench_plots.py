@@ -28,26 +28,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.bench_loop import _checkpoint, _free_port, _motion  # noqa: E402
+from benchmarks.bench_loop import _checkpoint, _motion, _studio  # noqa: E402
 
 PHASE_S = 3.0
 PHASES = 6  # on, off, on, off, ...
 
 
 def run() -> dict:
-    from app.studio import Config, Studio
     from teleop.assist import CRP_CURRENT, load_crp_assist
 
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        cfg = Config(
-            rerun="save",
-            rerun_path=tmp / "live.rrd",
-            http_port=_free_port(),
-            out=tmp / "recordings",
-            checkpoints=tmp / "none",
-        )
-        studio = Studio(cfg).start()
+        studio = _studio(tmp)
         try:
             spec, ui = studio.spec, studio.ui
             ckpt, _ = _checkpoint(spec, tmp)
