@@ -1,7 +1,7 @@
 """What the hand feels, as the studio shows it: pure logic, no GUI (tested on its own).
 
 - `Ring`: a bounded ring buffer of fixed-width rows (the live plots' last few seconds);
-- `finger_means` / `finger_mean_matrix`: (n,) joint values -> (n_fingers,) per-finger means;
+- `finger_mean_matrix`: (n,) joint values -> (n_fingers,) per-finger means as one matrix product;
 - `OverrideWatch`: when, and by how much, the target sent departs from the operator's command
   for longer than a grace period (an assist holding the hand against the command);
 - `ObjectWatch`: one object's state from the simulation's ground truth (intact / deforming /
@@ -61,11 +61,6 @@ def finger_mean_matrix(fingers, n_joints: int) -> np.ndarray:
     for i, (_, idx) in enumerate(fingers):
         m[i, list(idx)] = 1.0 / len(idx)
     return m
-
-
-def finger_means(values: np.ndarray, fingers) -> np.ndarray:
-    """(n_fingers,) mean of `values` (n,) over each finger's joints (`spec.fingers`)."""
-    return np.array([float(np.mean(values[list(idx)])) for _, idx in fingers])
 
 
 @dataclass(frozen=True)

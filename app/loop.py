@@ -127,8 +127,6 @@ class LoopStats:
     stream_dropped: int = 0
     stream_latency_ms: float | None = None
     stream_latency_p99_ms: float | None = None
-    # the last LATENCY_WINDOW of each input's arrival -> command sent, ms ("ui": sliders, drags;
-    # "stream": keypoints); read them with `ControlLoop.latency_samples()`
 
 
 class ControlLoop:

@@ -523,13 +523,21 @@ class StudioUI:
 
         threading.Thread(target=work, name="studio-checkpoint-load", daemon=True).start()
 
+    def _loading_text(self) -> str:
+        """ "**Loading NAME for MODE...** N s" while a checkpoint loads, else "" (one read of
+        `_loading`: the load's thread may clear it at any moment)."""
+        loading = self._loading
+        if loading is None:
+            return ""
+        mode, name, since = loading
+        return f"**Loading {name} for {mode}...** {time.monotonic() - since:.0f} s"
+
     def _show_loading(self) -> None:
         """The Assist folder's loading indicator (callback thread at start / end, refresh thread between)."""
-        loading = self._loading
-        if loading is not None:
-            mode, name, since = loading
-            self.loading_md.content = f"**Loading {name} for {mode}...** {time.monotonic() - since:.0f} s"
-        self.loading_bar.visible = self.loading_md.visible = loading is not None
+        text = self._loading_text()
+        if text:
+            self.loading_md.content = text
+        self.loading_bar.visible = self.loading_md.visible = bool(text)
 
     def _on_checkpoint(self, event, mode: str) -> None:
         if event.client_id is None:
@@ -796,9 +804,9 @@ class StudioUI:
         latency = latency_line(loop.latency_samples())
         if latency:
             lines.insert(3, latency)
-        if self._loading is not None:
-            mode, name, since = self._loading
-            lines.insert(2, f"**Loading {name} for {mode}...** ({time.monotonic() - since:.0f} s)")
+        loading = self._loading_text()
+        if loading:
+            lines.insert(2, loading)
             self._show_loading()
         per_finger, overriding = override_summary(self.feel)
         if overriding:

@@ -49,7 +49,7 @@ class FeelSink:
         self._lock = threading.Lock()  # ring: appended on the loop thread, copied on the UI thread
         self.overrides = OverrideWatch(spec.fingers)
         self.objects: dict[str, ObjectWatch] = {}
-        self.object_states: dict[str, str] = {}
+        self.object_states: dict[str, tuple[str, str]] = {}  # name -> (state, motion)
         self.levels = np.zeros(self.nf)  # 0..1 per finger: how hard it presses (markers)
         # current full scale per joint: the torque limit in current units
         self._i_full = np.asarray(spec.torque_limit) / np.asarray(spec.current.k_tau)

@@ -64,7 +64,7 @@ def average_checkpoints(paths, out) -> Path:
                 )
         if c.model_config != ref.model_config:
             raise CheckpointError(f"{c.path}: model_config differs from {ref.path}'s")
-        if _plain(c.normalization) != _plain(ref.normalization):
+        if c.normalization != ref.normalization:  # plain data as saved (crp.checkpoint.to_plain)
             raise CheckpointError(f"{c.path}: normalization differs from {ref.path}'s (another dataset?)")
         if set(c.weights) != set(ref.weights):
             raise CheckpointError(f"{c.path}: weight names differ from {ref.path}'s")
@@ -89,18 +89,6 @@ def average_checkpoints(paths, out) -> Path:
         epoch=ref.epoch,
         metrics={**ref.metrics, "averaged_from": sources},
     )
-
-
-def _plain(x):
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if hasattr(x, "tolist"):
-        return np.asarray(x.tolist()).tolist()
-    return x
 
 
 def main(cfg: Config) -> int:

@@ -15,7 +15,7 @@ and waits for `("ok", value)` or `("error", errno, text, fatal)`:
 
     open path meta         create the episode file (`crp.episode.EpisodeWriter`)
     append columns         append one batch (`crp.episode.columns`) and flush it; value: frames so far
-    finish metrics final [extra]  write the metrics attribute (and `extra`'s tags and note), close,
+    finish metrics final extra  write the metrics attribute and `extra`'s tags and note, close,
                            rename to `final` (atomic)
     discard                close and delete the file
     abandon                close and leave the file (a `.partial` for recovery)
@@ -260,7 +260,7 @@ def serve(conn: Connection) -> None:
                 value = writer.n_frames
             elif op == "finish":
                 done, writer = writer, None
-                done.finish(args[0], **(args[2] if len(args) > 2 else {}))
+                done.finish(args[0], **args[2])
                 os.replace(done.path, args[1])  # atomic on POSIX: readers never see a half file
             elif op in ("discard", "abandon"):
                 done, writer = writer, None

@@ -18,7 +18,6 @@ from app.feel import (
     OverrideWatch,
     Ring,
     finger_mean_matrix,
-    finger_means,
     latency_summary,
     press_rgb,
 )
@@ -52,7 +51,7 @@ def test_ring_keeps_the_newest_rows_oldest_first():
 
 def test_finger_means(spec):
     q = np.arange(spec.n_joints, dtype=float)
-    means = finger_means(q, spec.fingers)
+    means = np.array([np.mean(q[list(idx)]) for _, idx in spec.fingers])  # each finger's joints
     assert means.shape == (len(spec.fingers),)
     assert means[0] == pytest.approx(np.mean(list(spec.fingers[0][1])))
     np.testing.assert_allclose(finger_mean_matrix(spec.fingers, spec.n_joints) @ q, means)
