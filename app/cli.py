@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("eval.collect", "record scripted demonstrations in sim to HDF5"),
     "inspect": ("app.inspect_cmd", "validate and summarise a folder of episodes"),
     "export": ("crp.export", "write a folder of episodes as a LeRobotDataset v3.0"),
+    "replay": ("app.replay_cmd", "open a recorded take in the studio and play it back"),
+    "rerun": ("app.rerun_cmd", "re-run a recorded take in sim under other assist modes, side by side"),
     "recover": ("app.recover_cmd", "recover or discard the takes a crash left unfinished in a folder"),
     "train": ("crp.train", "train a CRP model on recorded episodes"),
     "average": ("crp.average", "average the weights of saved epochs of one training run"),

@@ -104,6 +104,8 @@ class Config:
     keypoint_port: int = 0
     """WebSocket port for the keypoint stream on 127.0.0.1 (0: off)"""
     seed: int = 0
+    replay: Path | None = None
+    """a take (.h5) to open in the Recordings panel at start (`cat-studio replay` sets it)"""
 
     def validate(self) -> None:
         """Parse-time checks (`hands.argcheck`), run by `cat-studio` before anything starts."""
@@ -145,6 +147,7 @@ class Config:
         a.out_dir(self, "out")
         a.existing_dir(self, "checkpoints")
         a.at_least(self, "seed", 0)
+        a.existing_file(self, "replay")
         # last: they bind sockets for a moment; a busy port is an error, never a silent move
         a.port_free(self, "http_port", self.host, zero="any free port")
         a.port_free(self, "keypoint_port", "127.0.0.1")
@@ -179,22 +182,12 @@ def find_checkpoints(folder: Path, spec: HandSpec, has_wrist: bool = False) -> d
 
 def scene_kwargs(cfg: Config) -> dict:
     """Constructor arguments of the task scene: the hand and the object, where the scene takes them."""
-    import inspect
-
-    from scenes import scene_class
+    from scenes import scene_kwargs as kwargs_of
 
     try:
-        params = inspect.signature(scene_class(cfg.task).__init__).parameters
+        return kwargs_of(cfg.task, hand_name(cfg), cfg.object)
     except CatStudioError as exc:
         raise StudioError(str(exc)) from None
-    kwargs = {}
-    if "hand" in params:
-        kwargs["hand"] = hand_name(cfg)
-    if cfg.object is not None:
-        if "object" not in params:
-            raise StudioError(f"task {cfg.task!r} takes no --object (got {cfg.object!r})")
-        kwargs["object"] = cfg.object
-    return kwargs
 
 
 def _real_hand(cfg: Config, spec: HandSpec):
@@ -354,6 +347,8 @@ class Studio:
             keypoints=self.keypoints,
             grasp_aid=self._grasp_aid(),
             seed=cfg.seed,
+            scene_id=None if self.scene is None else (cfg.task, self._object_name() or None),
+            replay=cfg.replay,
         )
         self.ui = StudioUI(self.server, self.loop, ctx, self.snapshots)
         self.loop.start()

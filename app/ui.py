@@ -25,6 +25,7 @@ from app.ui_control import ControlPanel, Handoff
 from app.ui_help import LEGEND, shortcuts_html
 from app.ui_plots import FeelSink, LivePlots
 from app.ui_record import IDLE, RECORDING, STOPPED, RecordingSession
+from app.ui_replay import RecordingsPanel, wrist_qadr
 from app.ui_scene import SceneView, SimSnapshot
 from crp.errors import EpisodeError
 from hands.spec import HandSpec
@@ -63,6 +64,8 @@ class UIContext:
     keypoints: object | None = None  # teleop.keypoint_server.KeypointServer, when streaming
     grasp_aid: object | None = None  # () -> scenes.base.GraspAid in a grasp scene (the Task panel)
     seed: int = 0  # the scene's seed: "Reset scene" puts it back as it started
+    scene_id: tuple[str, str | None] | None = None  # (task, object) of the sim scene shown, or None
+    replay: Path | None = None  # a take to open in the Recordings panel at start (`cat-studio replay`)
 
 
 class SnapshotSink:
@@ -215,6 +218,11 @@ class StudioUI:
             self.view.add_tip_markers(ctx.site_ids)
         self._aim_camera()
         self._build()
+        if ctx.replay is not None:  # `cat-studio replay`: the take opens, paused at its start
+            try:
+                self.recordings.open(Path(ctx.replay))
+            except Exception as exc:
+                self._warn(f"replay of {ctx.replay}: {exc}")
         server.on_client_connect(self.control.connect)
         server.on_client_disconnect(self.control.disconnect)
         self._thread = threading.Thread(target=self._refresh, name="studio-ui", daemon=True)
@@ -311,6 +319,9 @@ class StudioUI:
             self.unfinished_discard = gui.add_button("Discard unfinished takes", color="red", visible=False)
             self.unfinished_discard.on_click(lambda e: self._on_unfinished(e, discard=True))
             self._show_unfinished()
+        self.recordings = RecordingsPanel(
+            self, lambda: self.ctx.session.out_dir, self.ctx.scene_id, wrist_qadr(self.ctx.model)
+        )
         with gui.add_folder("Retrain", expand_by_default=False):
             self.retrain = gui.add_button("Retrain", disabled=self.ctx.retrain is None)
             self.retrain.on_click(self._on_retrain)
@@ -562,6 +573,14 @@ class StudioUI:
         self.loop.set_estop(not engaged)
         self.estop.label = "Release E-stop" if not engaged else "E-STOP"
 
+    def engage_estop(self, why: str) -> None:
+        """Engage the E-stop from the studio itself (not a button press), saying why."""
+        if not self.loop.estop:
+            self._estop_at = time.monotonic()
+            self.loop.set_estop(True)
+            self.estop.label = "Release E-stop"
+            self._warn(f"E-stop engaged: {why}")
+
     def _on_reconnect(self, event) -> None:
         if self._controls(event):
             self.loop.request_reconnect()
@@ -596,6 +615,7 @@ class StudioUI:
             self._warn(f"recording: {exc}")
         self.keep.visible = self.discard.visible = False
         self.record.disabled = False
+        self.recordings.refresh()
 
     def _on_out_dir(self, event) -> None:
         if event.client_id is None:
@@ -764,7 +784,12 @@ class StudioUI:
             t0 = time.perf_counter()
             snap = self.snapshots.latest
             try:
-                if snap is not None:
+                self.recordings.tick(time.monotonic())
+                play = self.recordings.active
+                if play is not None:  # a take plays back in place of the live hand
+                    self.view.update(play.snapshot())
+                    self.view.set_tip_colors(play.levels[play.index])
+                elif snap is not None:
                     self.view.update(snap)
                     self.view.set_tip_colors(self.feel.levels)
                 self.plots.refresh(t0)
@@ -816,6 +841,10 @@ class StudioUI:
                 self.loop.warn(f"the assist held the hand away from the command: {overriding}")
         else:
             self._override_warned = False
+        if self.recordings.active is not None:
+            lines.insert(
+                0, f"**PLAYBACK: the 3D view shows {self.recordings.opened.name}, not the live hand**"
+            )
         if loop.error is not None:
             lines.insert(0, f"**LOOP STOPPED: {loop.error}**")
         self.status.content = "\n\n".join(lines)
@@ -842,6 +871,7 @@ class StudioUI:
                 tips = self.view.site_positions(snap, self.ctx.site_ids, q_cmd)
                 for tc, pos in zip(self.tips, tips):
                     tc.position = pos
+        self.recordings.update()
         self._update_retrain()
 
     def _update_retrain(self) -> None:
@@ -860,5 +890,6 @@ class StudioUI:
         if self.feel in self.loop.sinks:
             self.loop.sinks.remove(self.feel)
         self._stop.set()
+        self.recordings.close()
         self._thread.join(2.0)
         self._executor.shutdown(wait=False, cancel_futures=True)

@@ -58,13 +58,8 @@ class FeelSink:
         q_cmd, q_ref = record.q_cmd, record.q_ref
         self.overrides.update(record.wall, q_cmd, q_ref, record.held)
         current = np.asarray(record.state.current, dtype=np.float64)
-        if record.forces is not None:
-            forces = np.asarray(record.forces[: self.nf], dtype=np.float64)
-            self.levels = np.clip(forces / FORCE_FULL_N, 0.0, 1.0)
-        else:
-            forces = np.zeros(self.nf)
-            frac = np.abs(current) / self._i_full
-            self.levels = np.clip([frac[idx].max() for idx in self._tip_idx], 0.0, 1.0)
+        forces = None if record.forces is None else np.asarray(record.forces[: self.nf], dtype=np.float64)
+        self.levels = self.press_levels(forces, current)
         set_mm = obj_force = 0.0
         if record.objects:
             wrist_z = None if record.wrist_meas_pos is None else float(record.wrist_meas_pos[2])
@@ -75,10 +70,23 @@ class FeelSink:
             set_mm, obj_force = float(first["set_mm"]), float(first["force_n"])
         if not self.enabled:
             return
-        means = self._mean @ np.stack([q_cmd, q_ref, np.asarray(record.state.q), current], axis=1)  # (nf, 4)
-        row = np.concatenate([[record.wall], means.T.ravel(), forces, [set_mm, obj_force]])
+        row = self.row(record.wall, q_cmd, q_ref, record.state.q, current, forces, set_mm, obj_force)
         with self._lock:
             self.ring.append(row)
+
+    def press_levels(self, forces: np.ndarray | None, current: np.ndarray) -> np.ndarray:
+        """(nf,) 0..1, how hard each finger presses: its fingertip force (sim, N) against
+        `FORCE_FULL_N`, else (a real hand) its largest joint current against the torque limit's."""
+        if forces is not None:
+            return np.clip(np.asarray(forces)[: self.nf] / FORCE_FULL_N, 0.0, 1.0)
+        frac = np.abs(current) / self._i_full
+        return np.clip([frac[idx].max() for idx in self._tip_idx], 0.0, 1.0)
+
+    def row(self, t, q_cmd, q_ref, q, current, forces, set_mm: float, obj_force: float) -> np.ndarray:
+        """One row of the plots' layout (class docstring); forces None: zeros (a real hand)."""
+        means = self._mean @ np.stack([q_cmd, q_ref, np.asarray(q), current], axis=1)  # (nf, 4)
+        forces = np.zeros(self.nf) if forces is None else np.asarray(forces)[: self.nf]
+        return np.concatenate([[t], means.T.ravel(), forces, [set_mm, obj_force]])
 
     def window(self) -> np.ndarray:
         """(rows, width) copy of the buffered rows, oldest first."""
@@ -120,6 +128,9 @@ class LivePlots:
         x = {"label": "s"}
         empty = np.zeros(2)
         self.plots: dict[str, tuple[object, list]] = {}  # name -> (handle, [(what, finger)])
+        # () -> rows in the sink's layout to draw instead of the live window (a take playing back,
+        # its newest row the playhead), or None for the live window
+        self.source = None
         with gui.add_folder("Live plots", order=order):
             self.toggle = gui.add_checkbox("Show plots", initial_value=True)
             self.toggle.on_update(self._on_toggle)
@@ -185,7 +196,8 @@ class LivePlots:
         if not self.sink.enabled:
             return False
         if now - self._last >= 1.0 / PLOT_HZ:
-            rows = self.sink.window()
+            rows = self.source() if self.source is not None else None
+            rows = self.sink.window() if rows is None else rows
             if len(rows) >= 2:
                 self._last, self._rows, self._round = now, rows, list(self.plots.values())
         if not self._round:

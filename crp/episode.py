@@ -130,6 +130,8 @@ SIM_GROUP = "sim"
 SIM_FINGERTIP_FORCES = "fingertip_forces"  # (n_fingers,) N, normal contact force per fingertip
 SIM_OBS_PREFIX = "obs_"  # obs_<key>: a numeric entry of the scene's observation()
 SIM_OBS_MAX_VALUES = 64  # larger observation entries are not stored
+SIM_MJ_QPOS = "mj_qpos"  # (nq,) the whole MuJoCo qpos (hand, objects, pads): what replay draws
+SIM_MJ_MOCAP = "mj_mocap"  # (nmocap, 7) mocap body poses, position (m) + quaternion (wxyz)
 SIM_ALIASES = {"fingertip_force": SIM_FINGERTIP_FORCES}  # schema 1 studio takes
 
 # Root attributes: name -> type as stored (lists and dicts are JSON strings).
@@ -280,6 +282,8 @@ class Measurement:
     fingertip_forces: (n_fingers,) N, privileged normal contact force per fingertip (sim only)
     goal:             (9,) task-level goal pose (position + 6D rotation), or None
     observation:      the scene's `observation()` (sim only), stored as `sim/obs_<key>`
+    mj_state:         (qpos (nq,), mocap (nmocap, 7)) of the whole simulation (sim only), stored as
+                      `sim/mj_qpos` and `sim/mj_mocap`: enough to draw the tick again (replay)
     """
 
     state: HandState
@@ -287,6 +291,7 @@ class Measurement:
     fingertip_forces: np.ndarray | None = None
     goal: np.ndarray | None = None
     observation: Mapping | None = None
+    mj_state: tuple[np.ndarray, np.ndarray] | None = None
 
 
 _MAY_BE_NONE = ("wrist_pos", "wrist_quat", "wrist_target_pos", "wrist_target_quat", "goal", "intent")
@@ -388,6 +393,8 @@ def make_frame(
         sim[SIM_FINGERTIP_FORCES] = measured.fingertip_forces
     if measured.observation is not None:
         sim.update(sim_observation_entries(measured.observation))
+    if measured.mj_state is not None:
+        sim[SIM_MJ_QPOS], sim[SIM_MJ_MOCAP] = measured.mj_state
     wrist = measured.wrist_pose if measured.wrist_pose is not None else (None, None)
     target = wrist_target if wrist_target is not None else (None, None)
     s = measured.state
@@ -871,6 +878,8 @@ __all__ = [
     "RETARGETING",
     "SCHEMA_VERSION",
     "SIM_FINGERTIP_FORCES",
+    "SIM_MJ_MOCAP",
+    "SIM_MJ_QPOS",
     "SchemaVersionError",
     "WRIST_CHANNELS",
     "check_assist",

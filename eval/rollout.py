@@ -34,16 +34,19 @@ def scene_goal(scene: Scene) -> np.ndarray | None:
 
 def measure_scene(scene: Scene) -> Measurement:
     """Everything a frame records as measured, now: the hand state, the wrist pose, the privileged
-    fingertip forces (N), the goal pose (tasks with one) and the scene's observation."""
+    fingertip forces (N), the goal pose (tasks with one), the scene's observation and the whole
+    simulation state (for replay)."""
     sim = scene.hand.sim
     if sim is None:
         raise RolloutError(f"scene {scene.name}: its hand {scene.hand.spec.name} is not simulated")
+    d = sim.data
     return Measurement(
         state=scene.hand.read(),
         wrist_pose=sim.wrist_pose(),
         fingertip_forces=np.asarray(sim.fingertip_forces(), dtype=np.float64),
         goal=scene_goal(scene),
         observation=scene.observation(),
+        mj_state=(d.qpos.copy(), np.concatenate([d.mocap_pos, d.mocap_quat], axis=1)),
     )
 
 
@@ -69,12 +72,17 @@ def run_episode(
     meta: EpisodeMeta | None = None,
     name: str | None = None,
     max_time_factor: float = 1.5,
+    frames: int | None = None,
 ) -> dict:
     """Reset everything with `seed`, run until `scene.done`, return the outcome.
 
     assist:   a `teleop.assist.Assist` ((HandState, q_cmd) -> q_ref, `reset()`, `name`,
-              `checkpoint`), or None (plain retargeting).
+              `checkpoint`), or None (plain retargeting). One that changes mode within the episode
+              (`eval.rerun.SwitchingAssist`) has `frame_assist()`: the (mode, checkpoint) of its
+              last call, recorded per frame.
     recorder: when given, the episode is recorded and stopped with keep=True and the metrics.
+    frames:   run exactly this many ticks whatever `scene.done` says (a recorded command stream
+              replayed: `eval.rerun`); None: until `scene.done`.
     Returns {"metrics", "success", "frames", "duration_s", "wall_s", "path"}.
     Raises RolloutError if the scene is not done after max_time_factor * time_limit.
     """
@@ -83,15 +91,17 @@ def run_episode(
     if assist is not None:
         assist.reset()
     dt = 1.0 / scene.hand.spec.control_hz
-    max_frames = math.ceil(max_time_factor * scene.time_limit / dt) + 1
+    max_frames = math.ceil(max_time_factor * scene.time_limit / dt) + 1 if frames is None else int(frames)
     path = None
     if recorder is not None:
         meta = meta or default_meta(scene, operator, assist, seed)
         path = recorder.start(meta, name=name)
         mode = (meta.assist_mode, meta.checkpoint)  # one mode for the whole rollout, stored per frame
-    frames, t0 = 0, time.perf_counter()
+        frame_assist = getattr(assist, "frame_assist", None)  # an assist that switches says per frame
+    n_ticks, t0 = frames, time.perf_counter()
+    frames = 0
     try:
-        while not scene.done:
+        while (not scene.done) if n_ticks is None else frames < n_ticks:
             if frames >= max_frames:
                 raise RolloutError(
                     f"scene {scene.name} not done after {frames} frames ({frames * dt:.1f} s, "
@@ -117,7 +127,7 @@ def run_episode(
                         q_sent=q_sent,
                         wrist_target=(cmd.wrist_pos, cmd.wrist_quat),
                         intent=cmd.intent,
-                        assist=mode,
+                        assist=mode if frame_assist is None else frame_assist(),
                     )
                 )
             frames += 1

@@ -50,6 +50,22 @@ def scene_class(name: str) -> type[Scene]:
         raise UnknownSceneError(f"unknown task {name!r}; available: {', '.join(SCENES)}") from None
 
 
+def scene_kwargs(task: str, hand: str | None = None, object: str | None = None) -> dict:
+    """Constructor arguments of scene `task` for a hand (a spec name: "leap", "dex3_right") and an
+    object, given where the scene takes them; an object for a task without one is an error."""
+    import inspect
+
+    params = inspect.signature(scene_class(task).__init__).parameters
+    kwargs = {}
+    if hand is not None and "hand" in params:
+        kwargs["hand"] = hand
+    if object is not None:
+        if "object" not in params:
+            raise UnknownSceneError(f"task {task!r} takes no --object (got {object!r})")
+        kwargs["object"] = object
+    return kwargs
+
+
 def make_scene(name: str, seed: int = 0, **kwargs) -> Scene:
     """Build task `name` and reset it with `seed`. kwargs go to the scene's constructor."""
     scene = scene_class(name)(**kwargs)
@@ -75,6 +91,7 @@ __all__ = [
     "OperatorCommand",
     "Scene",
     "SceneCommand",
+    "scene_kwargs",
     "UnknownSceneError",
     "make_operator",
     "make_scene",
