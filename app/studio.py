@@ -287,7 +287,7 @@ class Studio:
             task=self.cfg.task if self.scene is not None else "",
             object=self._object_name(),
             operator="human",
-            seed=self.cfg.seed,
+            seed=self.cfg.seed if self.ui is None else self.ui.scene_seed,  # after "Reset scene, new seed"
             assist_mode=assist.name,
             checkpoint=assist.checkpoint or "",
         )

@@ -27,12 +27,14 @@ from app.ui_plots import FeelSink, LivePlots
 from app.ui_record import IDLE, RECORDING, STOPPED, RecordingSession
 from app.ui_replay import RecordingsPanel, wrist_qadr
 from app.ui_scene import SceneView, SimSnapshot
+from app.ui_wrist import WristFields
 from crp.errors import EpisodeError
 from hands.spec import HandSpec
 from scenes.operators import min_jerk
 from teleop.assist import MODE_USES_CURRENT, MODES, RETARGETING, load_crp_assist
 
 NO_CHECKPOINT = "(none found)"
+WRIST_TYPED_MOVE_S = 0.8  # s, the wrist's move to a typed pose (minimum jerk)
 # s after engaging the E-stop during which its button does not release it: the E-STOP key (Esc) and
 # a double click can reach the button again before its label reads "Release E-stop"
 ESTOP_RELEASE_GUARD_S = 1.0
@@ -63,7 +65,7 @@ class UIContext:
     access_summary: object | None = None  # () -> str: what the sockets require and expose (status panel)
     keypoints: object | None = None  # teleop.keypoint_server.KeypointServer, when streaming
     grasp_aid: object | None = None  # () -> scenes.base.GraspAid in a grasp scene (the Task panel)
-    seed: int = 0  # the scene's seed: "Reset scene" puts it back as it started
+    seed: int = 0  # the scene's seed at start ("Reset scene" puts it back as that seed has it)
     scene_id: tuple[str, str | None] | None = None  # (task, object) of the sim scene shown, or None
     replay: Path | None = None  # a take to open in the Recordings panel at start (`cat-studio replay`)
 
@@ -210,6 +212,7 @@ class StudioUI:
         self._loading: tuple[str, str, float] | None = None  # (mode, checkpoint, since) while one loads
         self._load_lock = threading.Lock()
         self._override_warned = False
+        self.scene_seed = int(ctx.seed)  # the seed of the scene's last reset ("Reset scene, new seed" adds 1)
         # what the hand feels (plots, override and object watches, fingertip markers): a cheap sink
         self.feel = FeelSink(self.spec, loop.cfg.hz, sim=loop.hand.sim is not None)
         loop.sinks.append(self.feel)
@@ -330,22 +333,39 @@ class StudioUI:
             self.retrain_use = gui.add_button("Use new checkpoint", visible=False)
             self.retrain_use.on_click(self._on_use_retrained)
         self._grasp_poses = (np.asarray(spec.open_pose), np.asarray(spec.closed_pose))
-        if self.ctx.grasp_aid is not None:
-            aid = self.ctx.grasp_aid()
+        aid = self.ctx.grasp_aid() if self.ctx.grasp_aid is not None else None
+        if aid is not None:
             self._grasp_poses = (np.asarray(aid.open), np.asarray(aid.closed))  # the demos' pinch
+        self.wrist_fields = None
+        if self.ctx.wrist_target is not None:  # a simulated hand on its arm
             with gui.add_folder("Task"):
-                self.approach = gui.add_button("Approach object")
-                self.approach.on_click(lambda e: self._on_task(e, "approach"))
-                self.lift = gui.add_button("Lift")
-                self.lift.on_click(lambda e: self._on_task(e, "lift"))
-                self.reset_scene = gui.add_button("Reset scene", color="gray")
-                self.reset_scene.on_click(lambda e: self._on_task(e, "reset"))
-                gui.add_markdown(
-                    "Approach opens the hand to the grasp's pre-shape and moves the wrist over the "
-                    "object and down to the grasp pose; close with "
-                    "the grasp slider (the demonstrators' pinch); Lift raises the wrist "
-                    f"{100 * aid.lift_m:.0f} cm. Reset scene puts the object and the hand back."
+                help_lines = []
+                if aid is not None:
+                    self.approach = gui.add_button("Approach object")
+                    self.approach.on_click(lambda e: self._on_task(e, "approach"))
+                    self.lift = gui.add_button("Lift")
+                    self.lift.on_click(lambda e: self._on_task(e, "lift"))
+                    help_lines.append(
+                        "Approach opens the hand to the grasp's pre-shape and moves the wrist over the "
+                        "object and down to the grasp pose; close with the grasp slider (the "
+                        f"demonstrators' pinch); Lift raises the wrist {100 * aid.lift_m:.0f} cm."
+                    )
+                self.start_pose = gui.add_button("Start pose", color="gray")
+                self.start_pose.on_click(lambda e: self._on_task(e, "start"))
+                help_lines.append(
+                    "Start pose moves the wrist back to where the scene (and its scripted operators) start."
                 )
+                if self.loop.scene is not None:
+                    self.reset_scene = gui.add_button("Reset scene", color="gray")
+                    self.reset_scene.on_click(lambda e: self._on_task(e, "reset"))
+                    self.reset_new = gui.add_button("Reset scene, new seed", color="gray")
+                    self.reset_new.on_click(lambda e: self._on_task(e, "reset_new"))
+                    help_lines.append(
+                        "Reset scene puts the objects and the hand back as the scene's seed has them; "
+                        "with a new seed, the next seed's scene (object placement, noise)."
+                    )
+                self.wrist_fields = WristFields(gui, self.ctx.wrist_target, self._on_wrist_typed)
+                gui.add_markdown(" ".join(help_lines))
         with gui.add_folder("Joints"):
             q0 = self.loop.q_cmd
             self.grasp = gui.add_slider("grasp", 0.0, 1.0, 0.01, 0.0)
@@ -376,7 +396,8 @@ class StudioUI:
             for i in range(len(self.ctx.site_ids)):
                 tc = self.server.scene.add_transform_controls(
                     f"/targets/tip{i}",
-                    scale=0.03,
+                    scale=0.045,
+                    line_width=4.0,
                     disable_rotations=True,
                     position=tips[i],
                     depth_test=False,
@@ -387,7 +408,7 @@ class StudioUI:
         if self.ctx.wrist_target is not None:
             pos, quat = self.ctx.wrist_target
             self.wrist_gizmo = self.server.scene.add_transform_controls(
-                "/targets/wrist", scale=0.08, position=pos, wxyz=quat, depth_test=False
+                "/targets/wrist", scale=0.16, line_width=5.0, position=pos, wxyz=quat, depth_test=False
             )
             self._wrist_pose = (np.asarray(pos), np.asarray(quat))
             self.wrist_gizmo.on_update(self._on_wrist)
@@ -690,17 +711,22 @@ class StudioUI:
         if event.client_id is None or not self._controls(event):
             return
         try:
-            if what == "reset":
+            if what in ("reset", "reset_new"):
                 if self.ctx.session.state == RECORDING:
                     raise RuntimeError("stop the take before resetting the scene")
                 self._move_id += 1  # a move in progress stops
-                self.loop.request_scene_reset(self.ctx.seed)
+                if what == "reset_new":
+                    self.scene_seed += 1
+                self.loop.request_scene_reset(self.scene_seed)
                 self._grasp_value = 0.0
                 self.grasp.value = 0.0
                 if self.wrist_gizmo is not None and self.ctx.wrist_target is not None:
                     pos, quat = self.ctx.wrist_target
                     self.wrist_gizmo.position, self.wrist_gizmo.wxyz = pos, quat
                     self._wrist_pose = (np.asarray(pos), np.asarray(quat))
+                return
+            if what == "start":
+                self._go_wrist([(self.ctx.wrist_target, 1.5)])
                 return
             aid = self.ctx.grasp_aid()
             if what == "approach":
@@ -714,12 +740,24 @@ class StudioUI:
             else:
                 pos, quat = self._wrist_pose
                 legs = [((np.asarray(pos) + [0.0, 0.0, aid.lift_m], np.asarray(quat)), 1.5)]
-            self._move_id += 1
-            threading.Thread(
-                target=self._move_wrist, args=(legs, self._move_id), name="studio-wrist-move", daemon=True
-            ).start()
+            self._go_wrist(legs)
         except Exception as exc:
             self._warn(f"{what}: {exc}")
+
+    def _go_wrist(self, legs) -> None:
+        """Start a wrist move along `legs` (`_move_wrist`) on its own thread; it ends any other."""
+        self._move_id += 1
+        threading.Thread(
+            target=self._move_wrist, args=(legs, self._move_id), name="studio-wrist-move", daemon=True
+        ).start()
+
+    def _on_wrist_typed(self, event, pose) -> None:
+        """A value typed into the wrist fields: move there (the client in control only)."""
+        if not self._controls(event):
+            if self.wrist_fields is not None:
+                self.wrist_fields.show(self._wrist_pose)  # a viewer's typing is undone
+            return
+        self._go_wrist([(pose, WRIST_TYPED_MOVE_S)])
 
     _move_id = 0
 
@@ -871,6 +909,8 @@ class StudioUI:
                 tips = self.view.site_positions(snap, self.ctx.site_ids, q_cmd)
                 for tc, pos in zip(self.tips, tips):
                     tc.position = pos
+        if self.wrist_fields is not None and not self._dragging:
+            self.wrist_fields.show(self._wrist_pose)
         self.recordings.update()
         self._update_retrain()
 

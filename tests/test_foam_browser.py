@@ -19,6 +19,7 @@ import os
 import re
 import time
 
+import numpy as np
 import pytest
 from test_studio_browser import ARGS, CHROMIUM, choose, free_port, set_number, wait_until
 
@@ -122,3 +123,42 @@ def test_retargeting_crushes_the_cup_and_reset_scene_brings_it_back(page, studio
     assert (state, force, abs(height) <= 1, peak(page)) == ("intact", 0.0, True, 0.0)
     wait_until(lambda: all(rgb == IDLE_RGB for rgb in studio.ui.view.tip_rgb), what="markers grey again")
     assert studio.loop.mode == RETARGETING and studio.ui.grasp.value == 0.0
+
+
+def test_typed_wrist_pose_moves_the_wrist_and_a_new_seed_resets_the_scene(page, studio):
+    from test_studio_browser import row
+
+    page.get_by_role("button", name="Reset scene", exact=True).click()
+    ticks_later(studio, 15)
+    sim = studio.hand.sim
+    start = np.asarray(sim.wrist_target()[0]).copy()
+    shown = [
+        float(x)
+        for x in (row(page, "Wrist position (m)").locator("input").nth(k).input_value() for k in range(3))
+    ]
+    np.testing.assert_allclose(shown, start, atol=6e-4)  # the fields show the wrist target
+    box = row(page, "Wrist position (m)").locator("input").nth(2)
+    box.fill(f"{start[2] - 0.03:.4f}")
+    box.press("Enter")
+    wait_until(
+        lambda: abs(sim.wrist_target()[0][2] - (start[2] - 0.03)) < 1e-3, timeout=30, what="wrist down 3 cm"
+    )
+    np.testing.assert_allclose(sim.wrist_target()[0][:2], start[:2], atol=1e-6)  # only z changed
+    yaw = row(page, "Wrist roll/pitch/yaw (deg)").locator("input").nth(2)
+    before = np.asarray(sim.wrist_target()[1]).copy()
+    yaw.fill(f"{float(yaw.input_value()) + 20.0:.1f}")
+    yaw.press("Enter")
+    wait_until(
+        lambda: abs(np.dot(sim.wrist_target()[1], before)) < np.cos(np.radians(9.0)),
+        timeout=30,
+        what="turned",
+    )
+    page.get_by_role("button", name="Start pose", exact=True).click()
+    wait_until(lambda: np.linalg.norm(sim.wrist_target()[0] - start) < 1e-3, timeout=30, what="back at start")
+    # a new seed: the next take is recorded with it (a re-run rebuilds the same scene)
+    page.get_by_role("button", name="Reset scene, new seed", exact=True).click()
+    wait_until(lambda: studio.ui.scene_seed == 1, what="seed 1")
+    assert studio._meta().seed == 1
+    page.get_by_role("button", name="Reset scene", exact=True).click()  # same seed again
+    ticks_later(studio, 5)
+    assert studio.ui.scene_seed == 1
