@@ -13,6 +13,8 @@ Held-out evaluation runs every epoch as deployed: latent zero, no dropout;
 
 Files in `--out`:
     metrics.jsonl      one JSON object per epoch (losses, lambda_KL, lr, time, samples/s)
+    --progress-file    (optional, anywhere) the epoch under way: samples done of how many, rewritten
+                       about once a second, so a watcher sees progress inside a long epoch
     epoch_XXXX.pt      a checkpoint every `checkpoint_every` epochs (the newest `keep_checkpoints`)
     best.pt            lowest eval_ref so far; the one to ship
     train_state.pt     model + optimizer + RNG + history for `--resume` (not a shipped checkpoint)
@@ -119,6 +121,10 @@ class Config:
     threads: int | None = None
     """torch CPU threads per process (None: torch's default)"""
     progress: bool = True
+    progress_file: Path | None = None
+    """a JSON file rank 0 rewrites about once a second: {"epoch", "epochs", "samples", "of", "epoch_s"}
+    of the epoch under way (epoch 0-based, epoch_s: seconds since it began; the studio's Retrain
+    reads it)"""
     fused_layers: bool = True
     """train the transformer layers through crp.fused_layers (~15 % faster CPU steps; same weights,
     same checkpoints); --no-fused-layers uses torch's nn.TransformerEncoderLayer as is"""
@@ -146,6 +152,7 @@ class Config:
             raise a.ConfigError(f"--data: {exc}") from None
         a.one_of(self, "layout", LAYOUTS)
         a.out_dir(self, "out")
+        a.out_file(self, "progress_file", ".json")
         out = Path(self.out)
         if self.resume and not (out / TRAIN_STATE).is_file():
             raise a.fail(self, "out", f"a run to continue with --resume ({out / TRAIN_STATE} does not exist)")
@@ -356,7 +363,31 @@ def _evaluate(model: CRPModel, data, d: _Dist, use_current: bool, batch: int = 1
     return {"eval_ref": ref / count, "eval_cur": cur / count if use_current else None}
 
 
-def _train_epoch(model, ddp_model, opt, data, global_batch, lam_kl, cfg, use_current, d, bar, epoch):
+class _ProgressFile:
+    """`--progress-file`: the epoch under way, rewritten atomically at most every `every_s` seconds."""
+
+    def __init__(self, path: Path, epochs: int, n_train: int, every_s: float = 1.0):
+        self.path, self.epochs, self.n_train, self.every_s = Path(path), epochs, n_train, every_s
+        self._last = -math.inf
+        self._epoch, self._t0 = -1, 0.0
+
+    def update(self, epoch: int, samples: int, force: bool = False) -> None:
+        now = time.monotonic()
+        if epoch != self._epoch:
+            self._epoch, self._t0 = epoch, now
+        if not force and now - self._last < self.every_s:
+            return
+        self._last = now
+        row = {"epoch": epoch, "epochs": self.epochs, "samples": samples, "of": self.n_train}
+        row["epoch_s"] = now - self._t0  # since the epoch began
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps(row))
+        os.replace(tmp, self.path)
+
+
+def _train_epoch(
+    model, ddp_model, opt, data, global_batch, lam_kl, cfg, use_current, d, bar, epoch, report=None
+):
     """One pass over the training split in the order a single process would take.
 
     Every rank draws the same permutation and latent noise from `_epoch_generator`; a global batch
@@ -398,6 +429,8 @@ def _train_epoch(model, ddp_model, opt, data, global_batch, lam_kl, cfg, use_cur
             sums += torch.stack(
                 [per_sample.sum(), ref.sum(), kl.sum(), cur.sum(), torch.tensor(float(len(idx)), device=dev)]
             ).double()
+        if report is not None:
+            report.update(epoch, min(start + gb, n))
         if bar is not None:
             bar.update(gb)
             if step % 10 == 0:
@@ -548,15 +581,32 @@ def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
         from tqdm import tqdm
 
         bar = tqdm(total=(hp.epochs - start) * n_train, unit="sample", dynamic_ncols=True)
+    report = None
+    if d.main and cfg.progress_file is not None:
+        Path(cfg.progress_file).parent.mkdir(parents=True, exist_ok=True)
+        report = _ProgressFile(cfg.progress_file, hp.epochs, n_train)
     try:
         for epoch in range(start, hp.epochs):
             t0 = time.perf_counter()
             lam_kl = kl_weight_at(epoch, hp.kl_weight, hp.kl_anneal_epochs)
             if bar is not None:
                 bar.set_description(f"epoch {epoch + 1}/{hp.epochs}")
+            if report is not None:
+                report.update(epoch, 0, force=True)
             row = {"epoch": epoch}
             row |= _train_epoch(
-                model, ddp_model, opt, train_data, hp.batch_size, lam_kl, cfg, use_current, d, bar, epoch
+                model,
+                ddp_model,
+                opt,
+                train_data,
+                hp.batch_size,
+                lam_kl,
+                cfg,
+                use_current,
+                d,
+                bar,
+                epoch,
+                report,
             )
             train_seconds = time.perf_counter() - t0
             row |= _evaluate(model, eval_data, d, use_current)

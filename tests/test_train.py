@@ -164,6 +164,31 @@ def test_tiny_dataset_overfits_and_writes_run_files(episodes, tmp_path):
     assert (tmp_path / "run" / "best.pt").stat().st_size < 10 * 2**20
 
 
+def test_progress_file_tells_the_epoch_under_way(episodes, tmp_path, monkeypatch):
+    import crp.train
+
+    folder, _ = episodes
+    ds = build_dataset([folder], "teleop")
+    seen = []
+    real = crp.train._ProgressFile.update
+
+    def spy(self, epoch, samples, force=False):
+        self.every_s = 0.0  # every step writes (the real file: at most once a second)
+        real(self, epoch, samples, force)
+        seen.append(json.loads(self.path.read_text()))
+
+    monkeypatch.setattr(crp.train._ProgressFile, "update", spy)
+    progress = tmp_path / "p" / "progress.json"
+    train(tiny_cfg(tmp_path / "run", epochs=2, batch_size=64, progress_file=progress), dataset=ds)
+    n = len(ds.train.obs)
+    steps = -(-n // 64)
+    assert [(r["epoch"], r["samples"]) for r in seen] == [
+        (e, s) for e in range(2) for s in [0, *(min(64 * (k + 1), n) for k in range(steps))]
+    ]
+    assert all(r["epochs"] == 2 and r["of"] == n and r["epoch_s"] >= 0 for r in seen)
+    assert seen[0]["epoch_s"] == 0.0 and not list(progress.parent.glob("*.tmp"))  # temp + rename
+
+
 def test_resume_continues_exactly_where_it_stopped(episodes, tmp_path):
     folder, _ = episodes
     ds = build_dataset([folder], "teleop")
