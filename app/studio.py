@@ -442,7 +442,7 @@ class Studio:
                 self.keypoints.close()
             self.session.close()
             if self.ctx_retrain is not None:
-                self.ctx_retrain.cancel()
+                self.ctx_retrain.close()
             if self.telemetry is not None:
                 self.telemetry.close()
             if self.server is not None:
