@@ -207,8 +207,10 @@ class RetrainManager:
             why = " · ".join(read_error(self.run_dir)) or "(it printed nothing)"
             self._state, self._ended = FAILED, f"training failed ({exit_text(rc)}) {at}: {why}"
         if self._state != DONE:
+            o = self._offer
+            best = None if o is None else f"epoch {o.epoch}, held-out loss {o.eval_ref:.4g}"
             self._ended += (
-                "; no checkpoint was saved" if self._offer is None else "; its best checkpoint is offered"
+                f"; the best checkpoint so far is offered: {best}" if best else "; no checkpoint was saved"
             )
         return RetrainStatus(self._state, self._ended, progress, self._offer)
 

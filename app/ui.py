@@ -25,6 +25,7 @@ from app.ui_control import ControlPanel, Handoff
 from app.ui_help import LEGEND, shortcuts_html
 from app.ui_plots import FeelSink, LivePlots
 from app.ui_record import IDLE, RECORDING, STOPPED, RecordingSession
+from app.ui_retrain import RetrainPanel
 from app.ui_scene import SceneView, SimSnapshot
 from crp.errors import EpisodeError
 from hands.spec import HandSpec
@@ -198,7 +199,6 @@ class StudioUI:
         self._stop = threading.Event()
         self._estop_at = -float("inf")  # monotonic s when the E-stop button last engaged it
         self._dragging = False
-        self._retrain_offer: Path | None = None
         # Value callbacks run here, one at a time and in arrival order, with the value the client
         # sent (captured on viser's event loop before the refresh thread can overwrite the handle).
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="studio-ui-cb")
@@ -311,13 +311,15 @@ class StudioUI:
             self.unfinished_discard = gui.add_button("Discard unfinished takes", color="red", visible=False)
             self.unfinished_discard.on_click(lambda e: self._on_unfinished(e, discard=True))
             self._show_unfinished()
-        with gui.add_folder("Retrain", expand_by_default=False):
-            self.retrain = gui.add_button("Retrain", disabled=self.ctx.retrain is None)
-            self.retrain.on_click(self._on_retrain)
-            self.retrain_bar = gui.add_progress_bar(0.0, visible=False)
-            self.retrain_md = gui.add_markdown("Trains on this session's kept episodes in the background.")
-            self.retrain_use = gui.add_button("Use new checkpoint", visible=False)
-            self.retrain_use.on_click(self._on_use_retrained)
+        with gui.add_folder("Retrain", expand_by_default=False):  # app/ui_retrain.py
+            self.retrain = RetrainPanel(
+                gui,
+                self.ctx.retrain,
+                lambda: list(self.ctx.session.kept),
+                self._controls,
+                self._warn,
+                self._on_use_retrained,
+            )
         self._grasp_poses = (np.asarray(spec.open_pose), np.asarray(spec.closed_pose))
         if self.ctx.grasp_aid is not None:
             aid = self.ctx.grasp_aid()
@@ -730,31 +732,27 @@ class StudioUI:
             if self.wrist_gizmo is not None and move_id == self._move_id:
                 self.wrist_gizmo.position, self.wrist_gizmo.wxyz = self._wrist_pose
 
-    def _on_retrain(self, event) -> None:
-        if not self._controls(event) or self.ctx.retrain is None:
-            return
-        try:
-            self.ctx.retrain.start(list(self.ctx.session.kept))
-            self.retrain_bar.visible = True
-            self.retrain_use.visible = False
-        except Exception as exc:
-            self._warn(f"retrain: {exc}")
-
     def _on_use_retrained(self, event) -> None:
-        if not self._controls(event) or self._retrain_offer is None:
+        offer = self.retrain.offer
+        if not self._controls(event) or offer is None:
             return
-        path, mode = self._retrain_offer, self.ctx.retrain.mode
+        path, mode = offer.path, self.ctx.retrain.mode
         dd = self.ckpt[mode]
         name = f"{path.parent.name}/{path.name}"  # retrain runs all write best.pt
         self._ckpt_paths[mode][name] = path
         dd.options = tuple(o for o in dd.options if o != NO_CHECKPOINT) + (name,)
         dd.disabled = False
         dd.value = name
-        try:
-            self._load(mode)
-            self.retrain_md.content = f"Loaded {path.name} for {mode}."
-        except Exception as exc:
-            self._warn(f"new checkpoint {path}: {exc}")
+
+        def load() -> None:  # seconds (torch, the model): not on viser's callback thread
+            try:
+                self._load(mode)
+                self.retrain.loaded(f"Loaded {name} (epoch {offer.epoch}) for {mode}.")
+            except Exception as exc:
+                self._warn(f"new checkpoint {path}: {exc}")
+                self.retrain.loaded(f"Could not load {name}: {exc}")
+
+        threading.Thread(target=load, name="studio-retrained-load", daemon=True).start()
 
     # --- the refresh thread -----------------------------------------------------------------
     def _refresh(self) -> None:
@@ -842,19 +840,7 @@ class StudioUI:
                 tips = self.view.site_positions(snap, self.ctx.site_ids, q_cmd)
                 for tc, pos in zip(self.tips, tips):
                     tc.position = pos
-        self._update_retrain()
-
-    def _update_retrain(self) -> None:
-        job = self.ctx.retrain
-        if job is None:
-            return
-        self.retrain.disabled = job.running or not self.ctx.session.kept
-        if job.running or job.finished:
-            self.retrain_bar.value = 100.0 * job.progress
-            self.retrain_md.content = job.message
-        if job.finished and job.checkpoint is not None and self._retrain_offer != job.checkpoint:
-            self._retrain_offer = job.checkpoint
-            self.retrain_use.visible = True
+        self.retrain.refresh()  # the Retrain folder (app/ui_retrain.py)
 
     def close(self) -> None:
         if self.feel in self.loop.sinks:

@@ -240,8 +240,11 @@ def test_cancel_stops_the_run_and_offers_its_best_checkpoint(tmp_path):
     status = wait_for(job, lambda s: not s.active, 30, "the run to stop")
     assert status.state == "cancelled" and job.proc.poll() is not None
     done = status.progress.done
-    assert status.message == f"cancelled after {done} of 5000 epochs; its best checkpoint is offered"
     offer = status.offer
+    assert status.message == (
+        f"cancelled after {done} of 5000 epochs; the best checkpoint so far is offered: epoch {offer.epoch}, "
+        f"held-out loss {offer.eval_ref:.4g}"
+    )
     assert offer.path == run_dir / "best.pt" and 1 <= offer.epoch <= done
     assert offer.eval_ref == pytest.approx(status.progress.eval_loss[offer.epoch - 1])
     assert re.fullmatch(rf"Use checkpoint from epoch {offer.epoch} \(held-out loss [\d.e-]+\)", offer.label)
@@ -261,7 +264,7 @@ def test_a_run_killed_from_outside_says_so_and_still_offers_its_best(tmp_path):
     status = wait_for(job, lambda s: not s.active, 30, "the run to end")
     assert status.state == "failed" and status.offer is not None
     assert status.message.startswith("training failed (exit -15: stopped by SIGTERM) after ")
-    assert status.message.endswith("; its best checkpoint is offered")
+    assert f"; the best checkpoint so far is offered: epoch {status.offer.epoch}, " in status.message
 
 
 def test_a_failed_run_shows_the_training_process_error(tmp_path):
