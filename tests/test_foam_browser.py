@@ -15,13 +15,12 @@ from run to run, and a grasp at the cup's yield force decides on a tick.
 
 from __future__ import annotations
 
-import os
 import re
 import time
 
 import numpy as np
 import pytest
-from test_studio_browser import ARGS, CHROMIUM, choose, free_port, set_number, wait_until
+from test_studio_browser import choose, free_port, own_browser_page, set_number, wait_until
 
 from app.feel import IDLE_RGB
 from app.studio import Config, Studio
@@ -53,18 +52,8 @@ def studio(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(studio):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (install Debian's chromium: make browser)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1280, "height": 900})
-        pg.goto(studio.url)
-        pg.wait_for_selector("text=Approach object", timeout=60000)
-        wait_until(lambda: studio.ui.controller is not None, what="the page gets control")
+    with own_browser_page(studio, "Approach object", height=900) as pg:
         yield pg
-        browser.close()
 
 
 def ticks_later(studio, n: int, timeout: float = 60.0) -> None:

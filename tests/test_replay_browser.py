@@ -9,13 +9,12 @@ the re-run's table beside the take as recorded.
 
 from __future__ import annotations
 
-import os
 import re
 
 import numpy as np
 import pytest
 from test_rerun import collect
-from test_studio_browser import ARGS, CHROMIUM, choose, free_port, wait_until
+from test_studio_browser import choose, free_port, own_browser_page, wait_until
 
 from app.studio import Config, Studio
 from crp.episode import SIM_MJ_QPOS, read_episode
@@ -48,19 +47,9 @@ def studio(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(studio):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (install Debian's chromium: make browser)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1280, "height": 900})
-        pg.goto(studio.url)
-        pg.wait_for_selector("text=index_pip", timeout=30000)
-        wait_until(lambda: studio.ui.controller is not None, what="the page gets control")
+    with own_browser_page(studio, "index_pip", height=900) as pg:
         pg.get_by_text("Recordings", exact=True).click()  # the folder starts closed
         yield pg
-        browser.close()
 
 
 def test_the_take_is_listed_and_plays_back_in_the_3d_view(page, studio):

@@ -8,12 +8,11 @@ a fraction of a second and a 5000-epoch run is cancelled after a few.
 
 from __future__ import annotations
 
-import os
 import re
 
 import pytest
 from test_retrain import TAKES, TINY, synthetic_episodes
-from test_studio_browser import ARGS, CHROMIUM, IMG, free_port, row, take_control, wait_until
+from test_studio_browser import IMG, free_port, own_browser_page, row, take_control, wait_until
 
 from app.retrain import RetrainManager
 from app.studio import Config, Studio
@@ -38,18 +37,8 @@ def studio(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(studio):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (install Debian's chromium: make browser)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1280, "height": 1000})
-        pg.goto(studio.url)
-        pg.wait_for_selector("text=index_pip", timeout=30000)
-        wait_until(lambda: studio.ui.controller is not None, what="first client gets control")
+    with own_browser_page(studio, "index_pip", height=1000) as pg:
         yield pg
-        browser.close()
 
 
 def tick(page, label: str, on: bool) -> None:

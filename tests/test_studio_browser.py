@@ -11,6 +11,7 @@ The pages open the URL the studio prints, which carries the session token.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import http.server
 import os
@@ -114,6 +115,24 @@ def browser():
         b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         yield b
         b.close()
+
+
+@contextlib.contextmanager
+def own_browser_page(studio, ready_text: str = "index_pip", height: int = 900):
+    """A Chromium of its own with one page on `studio`, ready once `ready_text` shows and a client
+    holds control (the module fixtures of the other browser test files)."""
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is absent (install Debian's chromium: make browser)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        pg = browser.new_page(viewport={"width": 1280, "height": height})
+        pg.goto(studio.url)
+        pg.wait_for_selector(f"text={ready_text}", timeout=60000)
+        wait_until(lambda: studio.ui.controller is not None, what="the page gets control")
+        yield pg
+        browser.close()
 
 
 def open_page(browser, studio, width: int = 1280, height: int = 800):
