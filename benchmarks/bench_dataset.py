@@ -18,10 +18,16 @@ Figures:
   dataset_build_train_samples, _eval_samples, _obs_mb   what came out (obs: float32 windows)
   dataset_synthetic_write_s        writing the 550 files (not part of the build)
   dataset_files_mb                 their size on disk
+  dataset_build_peak_rss_mb        peak resident memory of a fresh process that imports crp.data and
+                                   builds the same dataset (goal <= 1024); _baseline_mb: the same
+                                   process before the build (imports)
 """
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -74,6 +80,30 @@ def _write_collection(folder: Path) -> float:
     return time.perf_counter() - t0
 
 
+# VmHWM (the process's own high-water mark, reset by exec) rather than ru_maxrss, which a child
+# inherits from the process that forked it
+PEAK_SCRIPT = """
+import json, sys
+from crp.data import build_dataset
+def hwm():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+before = hwm()
+build_dataset(sys.argv[1], "teleop", H=10, K=10, eval_fraction=0.2, seed=0)
+print(json.dumps({"before": before, "peak": hwm()}))
+"""
+
+
+def peak_rss(folder: Path) -> dict:
+    """MB: peak RSS of a fresh process building the dataset of `folder`, and before it (Linux)."""
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-c", PEAK_SCRIPT, str(folder)], cwd=root, capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def run() -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_dataset_") as tmp:
         folder = Path(tmp)
@@ -82,6 +112,7 @@ def run() -> dict:
         t0 = time.perf_counter()
         ds = build_dataset(folder, "teleop", H=10, K=10, eval_fraction=0.2, seed=0)
         build_s = time.perf_counter() - t0
+        rss = peak_rss(folder)
     return {
         "dataset_build_s": round(build_s, 2),
         "dataset_build_source": (
@@ -94,6 +125,8 @@ def run() -> dict:
         "dataset_build_obs_mb": round((ds.train.obs.nbytes + ds.eval.obs.nbytes) / 2**20, 1),
         "dataset_synthetic_write_s": round(write_s, 2),
         "dataset_files_mb": round(files_mb, 1),
+        "dataset_build_peak_rss_mb": round(rss["peak"], 1),
+        "dataset_build_peak_rss_baseline_mb": round(rss["before"], 1),
     }
 
 

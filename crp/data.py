@@ -48,7 +48,7 @@ from scipy.ndimage import median_filter, uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from crp.episode import Episode, HandMismatchError, MissingKeyError, read_episode  # noqa: F401 (tests import it here)
-from crp.episode_scan import InvalidEpisode, check_episodes
+from crp.episode_scan import InvalidEpisode, InvalidEpisodesError, scan_episodes
 from hands.errors import CatStudioError
 from hands.spec import get_hand
 
@@ -97,8 +97,10 @@ class Layout:
     def datasets(self) -> tuple[str, ...]:
         """The episode datasets (crp.episode.CHANNELS keys) its samples are built from."""
         keys = ("observations/qpos", "observations/current", "action")  # current: the aux label
+        if self.observes_wrist:
+            keys += ("observations/wrist_pos", "observations/wrist_quat")
         if self.policy:
-            keys += ("observations/wrist_pos", "observations/wrist_quat", "observations/goal", "wrist_target")
+            keys += ("observations/goal", "wrist_target")
         return keys
 
 
@@ -417,22 +419,31 @@ def episode_arrays(
 
 
 def _samples(parts: list, H: int, K: int, norm: Normalization, motion_eps: float | None, D, A, n) -> Samples:
-    obs_l, act_l, cur_l, ep_l = [], [], [], []
-    for idx, obs, act, cur in parts:
+    """Windows of `parts` [(episode index, obs, act, cur)] written straight into arrays sized once
+    (no list of per-episode windows to concatenate: the peak memory is the result, not twice it)."""
+    keeps = [
+        motion_mask(action_chunks(act, K), motion_eps) if motion_eps is not None else np.ones(len(act), bool)
+        for _, _, act, _ in parts
+    ]
+    total = int(sum(int(k.sum()) for k in keeps))
+    out = Samples(
+        np.empty((total, H, D), np.float32),
+        np.empty((total, K, A), np.float32),
+        np.empty((total, n), np.float32),
+        np.empty(total, np.int64),
+    )
+    at = 0
+    for (idx, obs, act, cur), keep in zip(parts, keeps):
         # normalize per frame, then window: the same values, H (K) times less arithmetic
-        keep = motion_mask(action_chunks(act, K), motion_eps) if motion_eps is not None else slice(None)
+        m = int(keep.sum())
         obs_n = norm.obs.normalize(obs).astype(np.float32)
         act_n = norm.action.normalize(act).astype(np.float32)
-        obs_l.append(history_windows(obs_n, H)[keep])
-        act_l.append(action_chunks(act_n, K)[keep])
-        cur_l.append(norm.current.normalize(cur[keep]).astype(np.float32))
-        ep_l.append(np.full(cur_l[-1].shape[0], idx, dtype=np.int64))
-    if not parts:
-        return Samples(
-            np.zeros((0, H, D), np.float32), np.zeros((0, K, A), np.float32), np.zeros((0, n), np.float32),
-            np.zeros(0, np.int64),
-        )  # fmt: skip
-    return Samples(np.concatenate(obs_l), np.concatenate(act_l), np.concatenate(cur_l), np.concatenate(ep_l))
+        out.obs[at : at + m] = history_windows(obs_n, H)[keep]
+        out.action[at : at + m] = action_chunks(act_n, K)[keep]
+        out.current[at : at + m] = norm.current.normalize(cur[keep])
+        out.episode[at : at + m] = idx
+        at += m
+    return out
 
 
 def build_dataset(
@@ -452,7 +463,8 @@ def build_dataset(
 
     hand: require this hand; by default the first file's hand, and every other file must match.
     motion_eps: small-motion filter threshold on the action chunk (None: keep every chunk).
-    Every file is validated by `crp.episode.read_episode` (through `crp.episode_scan.check_episodes`):
+    Every file is validated by `crp.episode.read_episode` (through `crp.episode_scan.scan_episodes`),
+    one episode in memory at a time:
     any invalid one raises InvalidEpisodesError listing them all, unless skip_invalid (then they are
     left out and listed in `Dataset.skipped`).
     Raises DatasetError, or the crp.episode errors naming the file and key.
@@ -460,25 +472,41 @@ def build_dataset(
     lay = get_layout(layout)
     if H < 1 or K < 1:
         raise DatasetError(f"H and K must be >= 1, got H={H}, K={K}")
-    episodes, skipped = check_episodes(find_episodes(paths), hand=hand, skip_invalid=skip_invalid)
-    if not episodes:
-        raise DatasetError(f"every one of the {len(skipped)} episode files is invalid; nothing to train on")
-    files = [ep.path for ep in episodes]
-    first = episodes[0].meta
-    for ep in episodes[1:]:
-        if ep.meta.hand != first.hand:
+    # one episode in memory at a time: each is read, validated and turned into its per-frame
+    # arrays, then dropped (a paper-size set's episodes would otherwise all be held at once)
+    files, per_ep, skipped = [], [], []
+    first, first_path, any_intent, failed = None, None, False, None
+    all_files = find_episodes(paths)
+    for ep in scan_episodes(all_files, hand=hand):
+        if isinstance(ep, InvalidEpisode):
+            skipped.append(ep)
+            continue
+        if first is None:
+            first, first_path = ep.meta, ep.path
+        elif ep.meta.hand != first.hand:
             raise HandMismatchError(
-                f"{ep.path}: attribute 'hand' is {ep.meta.hand!r}, "
-                f"but {episodes[0].path.name} is {first.hand!r}"
+                f"{ep.path}: attribute 'hand' is {ep.meta.hand!r}, but {first_path.name} is {first.hand!r}"
             )
+        any_intent |= ep.intent is not None
+        if failed is None and not (skipped and not skip_invalid):
+            try:
+                per_ep.append(episode_arrays(ep, lay, intent_from))
+                files.append(ep.path)
+            except CatStudioError as exc:  # raised once every file is validated (invalid ones first)
+                failed = exc
+    if skipped and not skip_invalid:
+        raise InvalidEpisodesError(skipped, len(all_files))
+    if failed is not None:
+        raise failed
+    if first is None:
+        raise DatasetError(f"every one of the {len(skipped)} episode files is invalid; nothing to train on")
     n = len(first.joint_names)
     D, A = lay.obs_dim(n), lay.act_dim(n)
-    if intent_from == "intent" and lay.intent and all(ep.intent is None for ep in episodes):
+    if intent_from == "intent" and lay.intent and not any_intent:
         raise MissingKeyError(
-            f"intent_from='intent', but none of the {len(episodes)} episodes has dataset 'intent' "
-            f"(first: {episodes[0].path})"
+            f"intent_from='intent', but none of the {len(files)} episodes has dataset 'intent' "
+            f"(first: {first_path})"
         )
-    per_ep = [episode_arrays(ep, lay, intent_from) for ep in episodes]
     train_idx, eval_idx = split_episodes(len(files), eval_fraction, seed)
     norm = Normalization(
         obs=MinMax.fit(np.concatenate([per_ep[i][0] for i in train_idx])),

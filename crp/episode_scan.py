@@ -59,17 +59,4 @@ def scan_episodes(files: Sequence[str | Path], hand: str | None = None) -> Itera
             yield InvalidEpisode(path, _reason(exc, path), exc)
 
 
-def check_episodes(
-    files: Sequence[str | Path], hand: str | None = None, *, skip_invalid: bool = False
-) -> tuple[list[Episode], list[InvalidEpisode]]:
-    """Read every file; (valid episodes, invalid files). Raises InvalidEpisodesError, listing every
-    invalid file, if any is invalid, unless skip_invalid (then the caller says how many it skipped)."""
-    episodes, invalid = [], []
-    for item in scan_episodes(files, hand=hand):
-        (invalid if isinstance(item, InvalidEpisode) else episodes).append(item)
-    if invalid and not skip_invalid:
-        raise InvalidEpisodesError(invalid, len(files))
-    return episodes, invalid
-
-
-__all__ = ["InvalidEpisode", "InvalidEpisodesError", "check_episodes", "scan_episodes"]
+__all__ = ["InvalidEpisode", "InvalidEpisodesError", "scan_episodes"]

@@ -14,6 +14,7 @@ from crp.data import (
     action_chunks,
     action_frame,
     build_dataset,
+    episode_arrays,
     history_windows,
     intent_velocity,
     motion_mask,
@@ -30,6 +31,7 @@ from crp.episode import (
     HandMismatchError,
     MissingKeyError,
     SchemaVersionError,
+    read_episode,
     write_episode,
 )
 from crp.episode_scan import InvalidEpisodesError
@@ -214,6 +216,42 @@ def test_samples_against_hand_computed_windows_and_chunks(tmp_path):
     raw = 100.0 * np.linspace(0, 1, T)[:, None] * np.ones((1, 16))
     np.testing.assert_allclose(cur, smooth_current(raw), rtol=1e-5, atol=1e-3)
     assert ds.train.obs.dtype == np.float32 and np.all(ds.train.episode == 0)
+
+
+def test_streamed_build_equals_the_per_episode_windows_concatenated(tmp_path):
+    """build_dataset reads one episode at a time and fills its arrays in place; the samples are
+    exactly the per-episode windows and chunks of the training split, concatenated in order."""
+    files = [_write(tmp_path / f"e{i}.h5", T=15 + 3 * i, offset=0.1 * i, seed=i) for i in range(5)]
+    for eps in (None, 0.01):
+        ds = build_dataset(tmp_path, "teleop_wrist", H=4, K=3, eval_fraction=0.4, seed=1, motion_eps=eps)
+        for split, names in ((ds.train, ds.train_episodes), (ds.eval, ds.eval_episodes)):
+            obs, act, cur, idx = [], [], [], []
+            for name in names:
+                o, a, c = episode_arrays(read_episode(name), "teleop_wrist")
+                keep = motion_mask(action_chunks(a, 3), eps) if eps is not None else slice(None)
+                norm = ds.normalization
+                obs.append(history_windows(norm.obs.normalize(o).astype(np.float32), 4)[keep])
+                act.append(action_chunks(norm.action.normalize(a).astype(np.float32), 3)[keep])
+                cur.append(norm.current.normalize(c[keep]).astype(np.float32))
+                idx.append(np.full(len(cur[-1]), ds.episodes.index(name)))
+            np.testing.assert_array_equal(split.obs, np.concatenate(obs))
+            np.testing.assert_array_equal(split.action, np.concatenate(act))
+            np.testing.assert_array_equal(split.current, np.concatenate(cur))
+            np.testing.assert_array_equal(split.episode, np.concatenate(idx))
+    assert sorted(ds.episodes) == sorted(str(f) for f in files)
+
+
+def test_invalid_files_are_listed_before_a_layout_error_of_a_valid_one(tmp_path):
+    _write(tmp_path / "a_no_wrist.h5", absent=WRIST_CHANNELS)  # valid, but teleop_wrist needs the wrist
+    (tmp_path / "b_broken.h5").write_bytes(b"not an hdf5 file")
+    with pytest.raises(InvalidEpisodesError, match="b_broken.h5"):
+        build_dataset(tmp_path, "teleop_wrist", eval_fraction=0.0)
+    # (a teleop_wrist layout observes the wrist: the absent channel is named, not a vague error)
+    with pytest.raises(
+        AbsentChannelError,
+        match=r"a_no_wrist\.h5: layout teleop_wrist needs dataset 'observations/wrist_pos'",
+    ):
+        build_dataset(tmp_path, "teleop_wrist", eval_fraction=0.0, skip_invalid=True)
 
 
 # --- split --------------------------------------------------------------------------------
