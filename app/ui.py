@@ -614,6 +614,8 @@ class StudioUI:
         session = self.ctx.session
         try:
             if session.state == IDLE:
+                if self.recordings.active is not None:
+                    self.recordings.close_playback()  # a take records the live hand: show it
                 session.start()
                 self.record.label = "Stop"
             elif session.state == RECORDING:

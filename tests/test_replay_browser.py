@@ -82,6 +82,14 @@ def test_the_take_is_listed_and_plays_back_in_the_3d_view(page, studio):
     wait_until(
         lambda: page.get_by_text("PLAYBACK: the 3D view shows", exact=False).count() == 0, what="status"
     )
+    # Record during playback goes back to the live hand first (a take records what is live)
+    page.get_by_role("button", name="Open take", exact=True).click()
+    wait_until(lambda: ui.recordings.active is not None, what="opened again")
+    page.get_by_role("button", name="Record", exact=True).click()
+    wait_until(lambda: ui.recordings.active is None and ui.ctx.session.state == "recording", what="recording")
+    page.get_by_role("button", name="Stop", exact=True).click()
+    page.get_by_role("button", name="Discard", exact=True).click()
+    wait_until(lambda: ui.ctx.session.state == "idle", what="take discarded")
 
 
 def test_rerun_under_another_mode_shows_both_outcomes(page, studio):
