@@ -36,6 +36,7 @@ import numpy as np
 from hands.errors import HandError
 from hands.mjcf import FINGER_FRICTION, PALM_BODY, add_servo_actuators, add_wrist, balance_wrist, configure
 from hands.spec import HandSpec
+from hands.visuals import add_builtin_visuals
 
 
 @dataclass(frozen=True)
@@ -263,6 +264,7 @@ def build_builtin_mjspec(spec: HandSpec) -> mujoco.MjSpec:
         # the second link of a finger overlaps the palm edge at its joint
         for body in bodies[1:2]:
             mjspec.add_exclude(bodyname1=PALM_BODY, bodyname2=body.name)
+    add_builtin_visuals(mjspec, table, spec)  # drawing only: no contacts, no mass (hands.visuals)
     add_servo_actuators(mjspec, spec)
     balance_wrist(mjspec)
     return mjspec
