@@ -66,6 +66,9 @@ class Config:
     object: Annotated[str | None, tyro.conf.arg(help=OBJECT_HELP)] = None
     backend: Literal["sim", "leap", "dex3"] = "sim"
     """sim, or a real hand"""
+    model: Literal["builtin", "menagerie"] = "builtin"
+    """hand model: builtin, or menagerie (the official LEAP / Dex3 meshes, from the mujoco-menagerie
+    package or MENAGERIE_ROOT; where neither has them, a one-line note and the built-in model)"""
     port: str = "/dev/ttyUSB0"
     """LEAP: serial port of the Dynamixel bus"""
     side: Literal["left", "right"] = "left"
@@ -180,14 +183,30 @@ def find_checkpoints(folder: Path, spec: HandSpec, has_wrist: bool = False) -> d
     return out
 
 
-def scene_kwargs(cfg: Config) -> dict:
-    """Constructor arguments of the task scene: the hand and the object, where the scene takes them."""
+def scene_kwargs(cfg: Config, source: str | None = None) -> dict:
+    """Constructor arguments of the task scene: the hand, the object and the hand model's source
+    (`source`, default cfg.model), where the scene takes them."""
     from scenes import scene_kwargs as kwargs_of
 
     try:
-        return kwargs_of(cfg.task, hand_name(cfg), cfg.object)
+        return kwargs_of(cfg.task, hand_name(cfg), cfg.object, cfg.model if source is None else source)
     except CatStudioError as exc:
         raise StudioError(str(exc)) from None
+
+
+def model_source(cfg: Config, spec: HandSpec) -> tuple[str, str | None]:
+    """(source to build, note): `--model menagerie` where Menagerie has `spec`'s files; otherwise
+    "builtin" and a one-line note saying why (never a silent fallback)."""
+    if cfg.model == "builtin":
+        return "builtin", None
+    from hands.menagerie import menagerie_xml
+
+    try:
+        menagerie_xml(spec)
+    except CatStudioError as exc:
+        reason = " ".join(str(exc).split())
+        return "builtin", f"--model menagerie unavailable, showing the built-in model: {reason}"
+    return cfg.model, None
 
 
 def _real_hand(cfg: Config, spec: HandSpec):
@@ -237,11 +256,17 @@ class Studio:
         self.cfg = cfg
         self.spec = get_hand(hand_name(cfg)) if hand is None else hand.spec
         self.scene = scene
+        # the hand model: what --model asks for where it can be had (a note says when it cannot)
+        self.source, self.model_note = (
+            model_source(cfg, self.spec) if hand is None else (getattr(scene, "source", "builtin"), None)
+        )
+        if self.model_note is not None:
+            print(f"cat-studio studio: note: {self.model_note}", file=sys.stderr, flush=True)
         if hand is None:
             if cfg.backend == "sim":
                 from scenes import make_scene
 
-                self.scene = make_scene(cfg.task, seed=cfg.seed, **scene_kwargs(cfg))
+                self.scene = make_scene(cfg.task, seed=cfg.seed, **scene_kwargs(cfg, self.source))
                 hand = self.scene.hand
                 if hand.spec.name != self.spec.name:
                     raise StudioError(f"task {cfg.task!r} uses hand {hand.spec.name}, not {self.spec.name}")
@@ -253,8 +278,10 @@ class Studio:
         else:  # a real hand: the 3D view draws the built-in model at the measured joints
             from hands.models import build_hand_mjspec
 
-            self.model = build_hand_mjspec(self.spec).compile()
+            self.model = build_hand_mjspec(self.spec, self.source).compile()
         self.loop = ControlLoop(hand, LoopConfig(hz=cfg.hz), scene=self.scene)
+        if self.model_note is not None:
+            self.loop.warn(self.model_note)  # the status panel's warnings
         self.telemetry: Telemetry | None = None
         if cfg.rerun != "off":  # off is no Rerun at all: no take .rrd either (~1.4 MB per s of take)
             self.telemetry = Telemetry(
@@ -328,6 +355,7 @@ class Studio:
         ctx = UIContext(
             spec=self.spec,
             backend=cfg.backend if cfg.backend != "sim" else f"sim ({cfg.task})" if self.scene else "sim",
+            model_source=self.source,
             model=self.model,
             qpos_idx=self._qpos_idx,
             session=self.session,

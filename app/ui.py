@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from app.feel import INTACT, ObjectWatch, latency_summary
@@ -30,6 +31,7 @@ from app.ui_retrain import RetrainPanel
 from app.ui_scene import SceneView, SimSnapshot
 from app.ui_wrist import WristFields
 from crp.errors import EpisodeError
+from hands.mjcf import WRIST_BODY
 from hands.spec import HandSpec
 from scenes.operators import min_jerk
 from teleop.assist import MODE_USES_CURRENT, MODES, RETARGETING, load_crp_assist
@@ -51,6 +53,7 @@ class UIContext:
     model: object  # mujoco.MjModel for the 3D view
     qpos_idx: np.ndarray
     session: RecordingSession
+    model_source: str = "builtin"  # where that model's hand comes from (hands.models.SOURCES)
     checkpoints: dict[str, list[Path]] = field(default_factory=dict)  # CRP mode -> candidates
     rerun_url: str | None = None
     telemetry: object | None = None
@@ -69,6 +72,33 @@ class UIContext:
     seed: int = 0  # the scene's seed at start ("Reset scene" puts it back as that seed has it)
     scene_id: tuple[str, str | None] | None = None  # (task, object) of the sim scene shown, or None
     replay: Path | None = None  # a take to open in the Recordings panel at start (`cat-studio replay`)
+
+
+def camera_pose(hand: np.ndarray, objects: np.ndarray | None, wrist_axes: np.ndarray):
+    """(look_at (3,), position (3,)) m, world: the first view of the hand and what it will touch.
+
+    hand, objects: centres (3,) m of the hand's bodies and of the scene's objects (None: none);
+    wrist_axes (3, 3): the wrist frame's axes as columns (x along the fingers, y toward the index
+    side of a right hand). The camera looks at the point halfway between hand and objects, from
+    the side of the fingers' closing plane away from the LEAP thumb (wrist -y, a little ahead of
+    the fingers) and slightly above, far enough back to hold both.
+    """
+    look_at = hand if objects is None else 0.5 * (hand + objects)
+    span = 0.0 if objects is None else float(np.linalg.norm(hand - objects))
+
+    def horizontal(v):
+        v = np.array([v[0], v[1], 0.0])
+        n = np.linalg.norm(v)
+        return v / n if n > 1e-6 else None
+
+    side = horizontal(-wrist_axes[:, 1])
+    ahead = horizontal(wrist_axes[:, 0])
+    if side is None:  # the fingers' closing plane lies flat: look along the fingers instead
+        side, ahead = ahead if ahead is not None else np.array([0.0, -1.0, 0.0]), np.zeros(3)
+    elif ahead is None:
+        ahead = np.zeros(3)
+    view = side + 0.35 * ahead + np.array([0.0, 0.0, 0.45])
+    return look_at, look_at + (0.35 + 0.6 * span) * view / np.linalg.norm(view)
 
 
 class SnapshotSink:
@@ -232,13 +262,16 @@ class StudioUI:
         self._thread.start()
 
     def _aim_camera(self) -> None:
-        """Start the view close to the hand (the default camera sits metres away)."""
+        """Start the view on the hand and the scene's objects (the default camera sits metres away)."""
         snap = self.snapshots.latest
         if snap is None or not self.view.hand:
             return
-        center = self.view.hand_center(snap)
-        self.server.initial_camera.look_at = tuple(center)
-        self.server.initial_camera.position = tuple(center + np.array([0.35, -0.35, 0.3]))
+        hand, objects = self.view.focus(snap)
+        wrist = mujoco.mj_name2id(self.ctx.model, mujoco.mjtObj.mjOBJ_BODY, WRIST_BODY)  # the wrist frame
+        axes = self.view.body_frame(snap, wrist if wrist >= 0 else self.view.hand[0])[1]
+        look_at, position = camera_pose(hand, objects, axes)
+        self.server.initial_camera.look_at = tuple(look_at)
+        self.server.initial_camera.position = tuple(position)
 
     # --- control hand-over (app/ui_control.py) ----------------------------------------------
     @property
@@ -844,7 +877,8 @@ class StudioUI:
         dropped = getattr(self.ctx.telemetry, "dropped", 0)
         warnings = "\n".join(f"- {w}" for w in list(loop.warnings)[-4:]) or "- none"
         lines = [
-            f"**Backend:** {self.ctx.backend} · **Hand:** {self.spec.display_name}",
+            f"**Backend:** {self.ctx.backend} · **Hand:** {self.spec.display_name} "
+            f"({self.ctx.model_source} model)",
             f"**Mode:** {loop.mode}{' · **E-STOP ENGAGED**' if loop.estop else ''}",
             f"**Loop:** {stats.rate_hz:.1f} Hz (target {loop.cfg.hz:g}) · tick {stats.ticks}",
             f"**Last tick (ms):** {timings}",

@@ -27,7 +27,8 @@ def _hex(rgb) -> str:
 LEGEND = (
     f'<span style="color:{_hex(GHOST_CMD_RGB)}">■</span> blue ghost: your command q_cmd · '
     f'<span style="color:{_hex(GHOST_CRP_RGB)}">■</span> orange ghost: the target sent (CRP modes) · '
-    "solid hand: the hand as simulated / measured · fingertip dots: grey = no press, red = pressing "
+    "solid dark hand (grey fingertip pads): the hand as simulated / measured · "
+    "fingertip dots: grey = no press, red = pressing "
     "(contact force in sim, motor current on a real hand)"
 )
 

@@ -1,12 +1,21 @@
 """The studio's 3D view: MuJoCo geoms -> trimesh meshes in viser, once; then body poses in batches.
 
-Three copies of the hand are drawn: the simulated one (solid, with the
-scene's objects), a translucent ghost at the operator's command `q_cmd` and
-a second ghost at the target sent (the CRP) while a CRP mode runs. A marker on each fingertip
+Three copies of the hand are drawn: the simulated one (solid, with the scene's objects and
+static geoms such as the table), a translucent ghost at the operator's command `q_cmd` and a
+second ghost at the target sent (the CRP) while a CRP mode runs. A marker on each fingertip
 of the simulated (or measured) hand turns from grey to red with how hard that finger presses
 (contact force in sim, motor current on a real hand; `set_tip_colors`). Poses
 come from forward kinematics on a private `MjData` filled from a snapshot of
 the loop's state, so the UI thread never touches the simulation's data.
+
+What is drawn of a body (`drawn_geoms`): its geoms in MuJoCo's visible groups 0-2 with some
+opacity, in their material's colour where they have one (`geom_rgba`). A body that has
+visual-only geoms (no contact, group 1 or 2: Menagerie's meshes, the built-in hands' shells from
+hands.visuals) shows those instead of its colliding primitives, which only stand in for them in
+the physics; colliding meshes (LEAP's rubber fingertips) are drawn either way. Shadows: the hand
+and the objects cast them, the table and the hand receive them, the objects do not (so the hand
+above an object never darkens it). A table (a world box named `table`) gets legs and the floor
+grid goes under them.
 
 That scratch `MjData` is shared by viser's callback threads (a fingertip drag
 asks where the tips are) and the refresh thread (drawing the ghosts), so every
@@ -29,6 +38,11 @@ from app.feel import IDLE_RGB, press_rgb
 GT = mujoco.mjtGeom
 GHOST_CMD_RGB = (80, 160, 255)
 GHOST_CRP_RGB = (255, 140, 40)
+VISUAL_GROUPS = (1, 2)  # groups of visual-only geoms (MuJoCo's and Menagerie's conventions)
+MAX_DRAWN_GROUP = 2  # MuJoCo's viewer shows groups 0-2 by default; Menagerie hides collision in 3
+DEFAULT_GEOM_RGBA = (0.5, 0.5, 0.5, 1.0)  # MuJoCo's: a geom with this rgba takes its material's
+TABLE_GEOM = "table"  # scenes.scene_utils.add_table
+TABLE_LEG_HEIGHT = 0.7  # m, drawn only
 
 
 @dataclass(frozen=True)
@@ -70,6 +84,43 @@ def geom_mesh(model: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
     return None
 
 
+def geom_rgba(model: mujoco.MjModel, g: int) -> np.ndarray:
+    """(4,) the colour MuJoCo draws geom `g` in: its own rgba, or its material's where it has a
+    material and left rgba at MuJoCo's default (Menagerie's geoms colour through materials)."""
+    mat = int(model.geom_matid[g])
+    if mat >= 0 and np.allclose(model.geom_rgba[g], DEFAULT_GEOM_RGBA):
+        return model.mat_rgba[mat].copy()
+    return model.geom_rgba[g].copy()
+
+
+def is_visual_only(model: mujoco.MjModel, g: int) -> bool:
+    """True for a geom that only draws: no contact bits, in a visual group."""
+    return (
+        not model.geom_contype[g]
+        and not model.geom_conaffinity[g]
+        and int(model.geom_group[g]) in VISUAL_GROUPS
+    )
+
+
+def drawn_geoms(model: mujoco.MjModel, body: int) -> list[int]:
+    """The geoms of `body` the view draws (see the module docstring)."""
+    geoms = [
+        g
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == body
+        and model.geom_group[g] <= MAX_DRAWN_GROUP
+        and geom_rgba(model, g)[3] > 0
+    ]
+    if not any(is_visual_only(model, g) for g in geoms):
+        return geoms
+    return [g for g in geoms if is_visual_only(model, g) or model.geom_type[g] == GT.mjGEOM_MESH]
+
+
+def object_bodies(model: mujoco.MjModel, hand: set[int]) -> list[int]:
+    """Bodies that are neither the world nor the hand's and draw something: the scene's objects."""
+    return [b for b in range(1, model.nbody) if b not in hand and drawn_geoms(model, b)]
+
+
 def hand_bodies(model: mujoco.MjModel, qpos_idx: np.ndarray) -> set[int]:
     """Bodies of the tree that carries the hand's joints (shares their root body)."""
     joint_of_qpos = {int(model.jnt_qposadr[j]): j for j in range(model.njnt)}
@@ -91,8 +142,13 @@ class SceneView:
         self._lock = threading.Lock()
         self.qpos_idx = np.asarray(qpos_idx)
         self.hand = sorted(hand_bodies(model, self.qpos_idx))
-        server.scene.add_grid("/ground", width=1.0, height=1.0, cell_size=0.05, position=(0.0, 0.0, 0.0))
-        self.frames = self._add_copy("/sim", range(1, model.nbody), opacity=None, rgb=None)
+        self.objects = object_bodies(model, set(self.hand))
+        floor = self._add_table_legs()
+        server.scene.add_grid(
+            "/ground", width=2.0, height=2.0, cell_size=0.05, position=(0.0, 0.0, floor), shadow_opacity=0.2
+        )
+        server.scene.configure_default_lights(enabled=True, cast_shadow=True)
+        self.frames = self._add_copy("/sim", range(model.nbody), opacity=None, rgb=None)
         self.ghost_cmd = self._add_copy("/ghost_cmd", self.hand, opacity=0.25, rgb=GHOST_CMD_RGB)
         self.ghost_crp = self._add_copy("/ghost_crp", self.hand, opacity=0.3, rgb=GHOST_CRP_RGB)
         self.updates = 0
@@ -124,20 +180,39 @@ class SceneView:
                 marker.color = rgb
                 self.tip_rgb[i] = rgb
 
+    def _add_table_legs(self) -> float:
+        """Four legs under the scene's table (drawn only); returns the floor's z, m (0: no table)."""
+        g = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
+        if g < 0 or self.model.geom_bodyid[g] != 0 or self.model.geom_type[g] != GT.mjGEOM_BOX:
+            return 0.0
+        half, center = self.model.geom_size[g], self.model.geom_pos[g]
+        bottom = float(center[2] - half[2])
+        leg = np.array([0.025, 0.025, TABLE_LEG_HEIGHT / 2])
+        rgb = tuple(int(c) for c in 0.8 * 255 * geom_rgba(self.model, g)[:3])
+        for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+            pos = center + np.array([sx * (half[0] - 0.05), sy * (half[1] - 0.05), 0.0])
+            pos[2] = bottom - leg[2]
+            self.server.scene.add_box(
+                f"/table_legs/leg{i}", color=rgb, dimensions=2 * leg, position=pos, receive_shadow=True
+            )
+        return bottom - TABLE_LEG_HEIGHT
+
     def _add_copy(self, root: str, bodies, opacity, rgb) -> dict[int, object]:
         m = self.model
         frames = {}
         for b in bodies:
-            geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_rgba[g][3] > 0]
+            geoms = drawn_geoms(m, b)
             meshes = [(g, geom_mesh(m, g)) for g in geoms]
             meshes = [(g, mesh) for g, mesh in meshes if mesh is not None]
             if not meshes:
                 continue
             name = m.body(b).name or f"body{b}"
             frame = self.server.scene.add_frame(f"{root}/{name}", show_axes=False)
+            solid = opacity is None
             for g, mesh in meshes:
-                color = tuple(int(c) for c in (np.asarray(rgb) if rgb else 255 * m.geom_rgba[g][:3]))
-                alpha = float(m.geom_rgba[g][3])
+                rgba = geom_rgba(m, g)
+                color = tuple(int(c) for c in (np.asarray(rgb) if rgb else 255 * rgba[:3]))
+                alpha = float(rgba[3])
                 self.server.scene.add_mesh_simple(
                     f"{root}/{name}/g{g}",
                     vertices=np.asarray(mesh.vertices, dtype=np.float32),
@@ -146,8 +221,8 @@ class SceneView:
                     opacity=opacity if opacity is not None else (alpha if alpha < 1 else None),
                     position=m.geom_pos[g],
                     wxyz=m.geom_quat[g],
-                    cast_shadow=opacity is None,
-                    receive_shadow=opacity is None,
+                    cast_shadow=solid and b != 0,  # b 0: the world's static geoms (the table)
+                    receive_shadow=solid and b not in self.objects,
                 )
             frames[b] = frame
         return frames
@@ -185,6 +260,13 @@ class SceneView:
         """(3,) m, mean world position of the hand's bodies in the snapshot."""
         with self._lock:
             return self._fk(snap, None).xpos[self.hand].mean(axis=0)
+
+    def focus(self, snap: SimSnapshot) -> tuple[np.ndarray, np.ndarray | None]:
+        """(hand centre (3,), objects' centre (3,) or None without objects) m, world, in the snapshot."""
+        with self._lock:
+            d = self._fk(snap, None)
+            hand = d.xpos[self.hand].mean(axis=0)
+            return hand, (d.xpos[self.objects].mean(axis=0) if self.objects else None)
 
     def _poses(self, snap: SimSnapshot, q: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         d = self._fk(snap, q)

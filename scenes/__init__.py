@@ -50,9 +50,13 @@ def scene_class(name: str) -> type[Scene]:
         raise UnknownSceneError(f"unknown task {name!r}; available: {', '.join(SCENES)}") from None
 
 
-def scene_kwargs(task: str, hand: str | None = None, object: str | None = None) -> dict:
-    """Constructor arguments of scene `task` for a hand (a spec name: "leap", "dex3_right") and an
-    object, given where the scene takes them; an object for a task without one is an error."""
+def scene_kwargs(
+    task: str, hand: str | None = None, object: str | None = None, source: str | None = None
+) -> dict:
+    """Constructor arguments of scene `task` for a hand (a spec name: "leap", "dex3_right"), an
+    object and a hand model source ("builtin", "menagerie": hands.models.SOURCES), given where the
+    scene takes them; an object, or a model other than the built-in one, for a task without that
+    argument is an error."""
     import inspect
 
     params = inspect.signature(scene_class(task).__init__).parameters
@@ -63,6 +67,11 @@ def scene_kwargs(task: str, hand: str | None = None, object: str | None = None) 
         if "object" not in params:
             raise UnknownSceneError(f"task {task!r} takes no --object (got {object!r})")
         kwargs["object"] = object
+    if source is not None:
+        if "source" in params:
+            kwargs["source"] = source
+        elif source != "builtin":
+            raise UnknownSceneError(f"task {task!r} has only the built-in hand model (got --model {source})")
     return kwargs
 
 

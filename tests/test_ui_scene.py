@@ -17,15 +17,28 @@ from hands.spec import get_hand
 
 
 class StubScene:
-    """The part of viser's scene API SceneView uses; nodes are plain attribute holders."""
+    """The part of viser's scene API SceneView uses; nodes are plain attribute holders, and
+    `meshes` keeps each add_mesh_simple call's (name, kwargs)."""
+
+    def __init__(self):
+        self.meshes: list[tuple[str, dict]] = []
+        self.grid: dict = {}
 
     def add_grid(self, *a, **kw):
+        self.grid = kw
         return SimpleNamespace()
+
+    def add_box(self, *a, **kw):
+        return SimpleNamespace()
+
+    def configure_default_lights(self, *a, **kw):
+        pass
 
     def add_frame(self, *a, **kw):
         return SimpleNamespace(position=None, wxyz=None, visible=True)
 
-    def add_mesh_simple(self, *a, **kw):
+    def add_mesh_simple(self, name, **kw):
+        self.meshes.append((name, kw))
         return SimpleNamespace()
 
 
