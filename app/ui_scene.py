@@ -61,8 +61,11 @@ class SimSnapshot:
     crp_active: bool
 
 
-def geom_mesh(model: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
-    """Geom `g` as a mesh in its own frame, or None for types not drawn (planes, height fields)."""
+def geom_mesh(model: mujoco.MjModel, g: int, hull: bool = False) -> trimesh.Trimesh | None:
+    """Geom `g` as a mesh in its own frame, or None for types not drawn (planes, height fields).
+
+    hull: a mesh geom as its convex hull (the translucent ghosts: Menagerie's LEAP meshes hold
+    some 200k vertices, three copies of them are more than a software-rendered page draws)."""
     t, size = model.geom_type[g], model.geom_size[g]
     if t == GT.mjGEOM_BOX:
         return trimesh.creation.box(extents=2 * size)
@@ -80,7 +83,8 @@ def geom_mesh(model: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
         mid = model.geom_dataid[g]
         v0, nv = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
         f0, nf = model.mesh_faceadr[mid], model.mesh_facenum[mid]
-        return trimesh.Trimesh(model.mesh_vert[v0 : v0 + nv].copy(), model.mesh_face[f0 : f0 + nf].copy())
+        mesh = trimesh.Trimesh(model.mesh_vert[v0 : v0 + nv].copy(), model.mesh_face[f0 : f0 + nf].copy())
+        return mesh.convex_hull if hull else mesh
     return None
 
 
@@ -202,7 +206,7 @@ class SceneView:
         frames = {}
         for b in bodies:
             geoms = drawn_geoms(m, b)
-            meshes = [(g, geom_mesh(m, g)) for g in geoms]
+            meshes = [(g, geom_mesh(m, g, hull=opacity is not None)) for g in geoms]
             meshes = [(g, mesh) for g, mesh in meshes if mesh is not None]
             if not meshes:
                 continue
