@@ -185,11 +185,13 @@ def find_checkpoints(folder: Path, spec: HandSpec, has_wrist: bool = False) -> d
 
 def scene_kwargs(cfg: Config, source: str | None = None) -> dict:
     """Constructor arguments of the task scene: the hand, the object and the hand model's source
-    (`source`, default cfg.model), where the scene takes them."""
+    (`source`, default cfg.model; the built-in one is every scene's default, so it is not passed),
+    where the scene takes them."""
     from scenes import scene_kwargs as kwargs_of
 
+    source = cfg.model if source is None else source
     try:
-        return kwargs_of(cfg.task, hand_name(cfg), cfg.object, cfg.model if source is None else source)
+        return kwargs_of(cfg.task, hand_name(cfg), cfg.object, None if source == "builtin" else source)
     except CatStudioError as exc:
         raise StudioError(str(exc)) from None
 
