@@ -18,6 +18,11 @@ Figures:
                              from 0 to 1.0 over 2 s (one 0.0167 step per tick, no regard for the
                              cup), Lift; lifted = the cup 4 cm up and still touched. The browser test
                              (tests/test_foam_browser.py) drives the same panel by hand
+  crp_idle_drift_rad_<mode>: the grasp scene as reset (hand open in free space, over the cup),
+  crp_idle_drift_3s_rad_<mode>: the operator's command held still there for IDLE_S s under the
+                             mode: the largest |q_ref - q_cmd| of any joint over the whole hold
+                             (and over its first 3 s). A model that holds still when the operator
+                             does stays near 0; issue 13 asks for no drift at zero intent
   foam_seeds:                episodes per mode (and per path)
 """
 
@@ -34,6 +39,7 @@ CKPT = ROOT / "crp" / "checkpoints"
 SEEDS = int(os.environ.get("BENCH_FOAM_SEEDS", "10"))
 CONTACT_N = 0.1  # N: first contact
 LEAD_WINDOW_S = 0.5
+IDLE_S = 10.0
 
 
 def _assist(mode: str, spec):
@@ -69,6 +75,29 @@ def contact_lead(path: Path) -> float | None:
     t1 = min(len(peak), t0 + int(round(LEAD_WINDOW_S * ep.meta.control_hz)))
     lead = [syn.closure_of(ep.q_ref[t]) - syn.closure_of(ep.action[t]) for t in range(t0, t1)]
     return float(max(lead))
+
+
+def idle_drift(mode: str) -> tuple[float, float]:
+    """rad: the largest |q_ref - q_cmd| over IDLE_S s (its first 3 s) of a held command (module docstring)."""
+    from scenes import make_scene
+    from scenes.base import SceneCommand
+
+    scene = make_scene("grasp", seed=0, object="foam_cup")
+    assist = _assist(mode, scene.hand.spec)
+    if assist is not None:
+        assist.reset()
+    q_cmd = scene.hand.read().q.copy()
+    pos, quat = scene.hand.sim.wrist_target()
+    hz = scene.hand.spec.control_hz
+    gaps = []
+    for _ in range(int(IDLE_S * hz)):
+        state = scene.hand.read()
+        q_ref = q_cmd if assist is None else assist(state, q_cmd, wrist=scene.hand.wrist_pose())
+        sent = scene.step(
+            SceneCommand(q_ref=np.asarray(q_ref, dtype=np.float64), wrist_pos=pos, wrist_quat=quat)
+        )
+        gaps.append(float(np.max(np.abs(sent - q_cmd))))
+    return max(gaps), max(gaps[: int(3 * hz)])
 
 
 def _min_jerk_wrist(loop, start, goal, seconds: float):
@@ -130,6 +159,8 @@ def run() -> dict:
     scene = make_scene("grasp", object="foam_cup")
     operator = make_operator("novice", scene)
     out: dict = {"foam_seeds": SEEDS}
+    for mode in ("crp_no_current", "crp_current", "current_guard"):
+        out[f"crp_idle_drift_rad_{mode}"], out[f"crp_idle_drift_3s_rad_{mode}"] = idle_drift(mode)
     with tempfile.TemporaryDirectory() as tmp:
         for mode in ("retarget", "crp_no_current", "crp_current", "current_guard"):
             assist = _assist(mode, scene.hand.spec)

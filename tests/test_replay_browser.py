@@ -14,7 +14,7 @@ import re
 import numpy as np
 import pytest
 from test_rerun import collect
-from test_studio_browser import choose, free_port, own_browser_page, wait_until
+from test_studio_browser import IMG, choose, free_port, own_browser_page, wait_until
 
 from app.studio import Config, Studio
 from crp.episode import SIM_MJ_QPOS, read_episode
@@ -106,6 +106,8 @@ def test_rerun_under_another_mode_shows_both_outcomes(page, studio):
     assert rows.count() == 3  # header, the take, the re-run
     # the novice's stream under the same mode crushes the cup again: both rows say deformed
     assert [rows.nth(k).locator("td").nth(3).inner_text() for k in (1, 2)] == ["yes", "yes"]
+    table.scroll_into_view_if_needed()
+    page.screenshot(path=str(IMG / "recordings.png"))  # the README's picture of the panel
     reruns = list((studio.take.parent / "reruns").glob("*.h5"))
     assert len(reruns) == 1
     wait_until(lambda: page.get_by_text(f"reruns/{reruns[0].stem}", exact=False).count() > 0, what="listed")
