@@ -109,6 +109,7 @@ def main(cfg: Config) -> int:
             "note": take.note,
             "results": [result_dict(r) for r in results],
             "table": markdown_table(results),
+            "table_by_outcome": markdown_table(results, by_outcome=True),
         }
         print(json.dumps(doc, default=str))
         return 0

@@ -265,8 +265,9 @@ class RecordingsPanel:
         note = f"\n\n_{res['note']}_" if res.get("note") else ""
         lead = res["results"][-1].get("lead_in_s", 0.0)
         lead_txt = f" Lead-in {lead:.1f} s from the scene's reset to the take's first pose." if lead else ""
+        table = res["table_by_outcome"]
         self.rerun_md.content = (
-            f"**{self._job_take.name}: recorded vs re-run** (sim ground truth){note}\n\n{res['table']}\n\n"
+            f"**{self._job_take.name}: recorded vs re-run** (sim ground truth){note}\n\n{table}\n\n"
             f"Re-run saved in {RERUN_DIR}/: open it above to play it.{lead_txt}"
         )
         rerun_path = res["results"][-1].get("path")

@@ -456,8 +456,14 @@ def comparison_table(results: Sequence[RerunResult]) -> tuple[list[str], list[li
     return header, rows
 
 
-def markdown_table(results: Sequence[RerunResult]) -> str:
+def markdown_table(results: Sequence[RerunResult], by_outcome: bool = False) -> str:
+    """The comparison as a markdown table: a row per run, or (by_outcome) a row per outcome and a
+    column per run, which fits a narrow panel (the studio's Recordings panel)."""
     header, rows = comparison_table(results)
+    if by_outcome:
+        cols = ["recorded" if not r.rerun else f"re-run: {r.label}" for r in results]
+        rows = [[name, *(row[i] for row in rows)] for i, name in enumerate(header) if i > 0]
+        header = ["", *cols]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines)

@@ -9,11 +9,9 @@ tests/artifacts/looks_grasp.png (or $CAT_STUDIO_SCREENSHOTS).
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
-from test_studio_browser import ARGS, CHROMIUM, IMG, free_port, wait_until
+from test_studio_browser import IMG, dismiss_notices, free_port, own_browser_page, wait_until
 
 from app.studio import Config, Studio
 from scenes.scene_utils import quat_to_mat
@@ -41,18 +39,8 @@ def studio(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(studio):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (install Debian's chromium: make browser)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        pg = browser.new_page(viewport={"width": WIDTH, "height": HEIGHT})
-        pg.goto(studio.url)
-        pg.wait_for_selector("text=index_pip", timeout=60000)
-        wait_until(lambda: studio.server.get_clients(), timeout=30, what="the page connects")
+    with own_browser_page(studio, "index_pip", height=HEIGHT) as pg:  # 1280 wide: WIDTH
         yield pg
-        browser.close()
 
 
 def project(camera, point: np.ndarray, aspect: float) -> tuple[float, float, float]:
@@ -88,6 +76,7 @@ def test_first_view_frames_hand_and_cup_and_the_cup_shows(page, studio):
         assert depth > 0 and 0.05 < u < 0.95 and 0.05 < v < 0.95, (name, u, v)
     page.wait_for_timeout(3000)  # a few frames of the software renderer
     IMG.mkdir(parents=True, exist_ok=True)
+    dismiss_notices(page)
     path = IMG / "looks_grasp.png"
     page.screenshot(path=str(path))
     from PIL import Image

@@ -14,7 +14,7 @@ import re
 import numpy as np
 import pytest
 from test_rerun import collect
-from test_studio_browser import IMG, choose, free_port, own_browser_page, wait_until
+from test_studio_browser import IMG, choose, dismiss_notices, free_port, own_browser_page, wait_until
 
 from app.studio import Config, Studio
 from crp.episode import SIM_MJ_QPOS, read_episode
@@ -100,13 +100,15 @@ def test_rerun_under_another_mode_shows_both_outcomes(page, studio):
         timeout=120,
         what="re-run result",
     )
-    table = page.locator("table", has_text="recorded (Retargeting)")
+    table = page.locator("table", has_text="re-run: Retargeting")
     assert table.count() == 1
-    rows = table.locator("tr")
-    assert rows.count() == 3  # header, the take, the re-run
-    # the novice's stream under the same mode crushes the cup again: both rows say deformed
-    assert [rows.nth(k).locator("td").nth(3).inner_text() for k in (1, 2)] == ["yes", "yes"]
+    header = [c.inner_text().strip() for c in table.locator("tr").first.locator("th").all()]
+    assert header == ["", "recorded", "re-run: Retargeting"]  # the take and its re-run side by side
+    deformed = table.locator("tr", has_text="deformed").first.locator("td")
+    # the novice's stream under the same mode crushes the cup again: both columns say deformed
+    assert [deformed.nth(k).inner_text() for k in (1, 2)] == ["yes", "yes"]
     table.scroll_into_view_if_needed()
+    dismiss_notices(page)
     page.screenshot(path=str(IMG / "recordings.png"))  # the README's picture of the panel
     reruns = list((studio.take.parent / "reruns").glob("*.h5"))
     assert len(reruns) == 1

@@ -159,6 +159,7 @@ def test_the_cli_compares_and_refuses_bad_input(take, tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert [r["label"] for r in doc["results"]] == ["recorded (Retargeting)", RETARGETING]
     assert Path(doc["results"][1]["path"]).parent == out
+    assert doc["table_by_outcome"].splitlines()[0] == "|  | recorded | re-run: Retargeting |"
     assert cli(["rerun", str(take), "--mode", "Retargetting"]) == 2
     assert "--mode 'Retargetting': expected one of" in capsys.readouterr().err
     assert cli(["rerun", str(take), "--checkpoint", str(tmp_path / "nope.pt")]) == 2

@@ -182,6 +182,13 @@ def choose(page, label: str, option: str) -> None:
     page.get_by_role("option", name=option, exact=True).click()
 
 
+def dismiss_notices(page) -> None:
+    """Close the page's notifications (the test browser's "software WebGL" notice) before a screenshot."""
+    toast = page.locator(".mantine-Notification-root button")
+    for _ in range(toast.count()):
+        toast.first.click()
+
+
 def serve_folder(folder: Path) -> http.server.ThreadingHTTPServer:
     """A static file server on 127.0.0.1 (CORS open) for the Rerun web viewer to load a .rrd from."""
 
@@ -459,9 +466,7 @@ def test_screenshots_of_studio_and_rerun(browser, page, studio):
     take_control(page, studio)
     set_number(page, "grasp", 0.5)
     time.sleep(1.5)
-    toast = page.locator(".mantine-Notification-root button")  # "software WebGL" notice of the test browser
-    for i in range(toast.count()):
-        toast.nth(i).click()
+    dismiss_notices(page)
     IMG.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(IMG / "studio.png"))
     assert (IMG / "studio.png").stat().st_size > 10_000
