@@ -21,10 +21,16 @@ aggregation) while keeping most of the response to a sudden current change withi
 
 The network runs as a traced, frozen TorchScript graph: at batch 1 on a CPU the eager module
 spends more time in Python dispatch than in arithmetic (about 2x slower). `jit=False` runs eager.
+By default (`fast=True`) it is `crp.inference.FirstRows`, which computes only the M chunk entries
+the aggregation reads, and the tick around it works on preallocated buffers with the
+normalizations folded into one multiply-add each. `fast=False` is the reference tick: the
+model's own forward on the whole K-chunk, `ChunkAggregator`, the `MinMax` maps; both give the
+same q_ref within float32 rounding (tests/test_policy.py).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from collections import deque
@@ -35,6 +41,7 @@ import torch
 from crp.checkpoint import Checkpoint, check_checkpoint, load_checkpoint
 from crp.data import Normalization, get_layout, observation_frame, rot6d_to_quat
 from crp.errors import PolicyError
+from crp.inference import FirstRows
 from crp.model import CRPModel
 from hands.base import HandState
 from hands.spec import HandSpec, get_hand
@@ -83,8 +90,10 @@ class _ChunkOnly(torch.nn.Module):
         return self.model(obs).chunk
 
 
-def _compile(model: CRPModel, jit: bool):
-    net = _ChunkOnly(model).eval()
+def _compile(model: CRPModel, jit: bool, rows: int | None = None):
+    """The network to run per tick: obs (1, H, D) -> the (1, K, A) chunk, or with `rows` its first
+    rows as (rows, A) (`FirstRows`)."""
+    net = (_ChunkOnly(model) if rows is None else FirstRows(model, rows)).eval()
     if not jit:
         return net
     example = torch.zeros(1, model.cfg.H, model.cfg.obs_dim)
@@ -107,6 +116,14 @@ def _vector(x, n: int, what: str) -> np.ndarray:
     return arr
 
 
+def _fast_vector(x, n: int, what: str) -> np.ndarray:
+    """`_vector` for the fast tick: a float64 (n,) array passes with one sum (a non-finite entry
+    makes it non-finite); anything else goes through `_vector`, which names what is wrong."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,) and math.isfinite(x.sum()):
+        return x
+    return _vector(x, n, what)
+
+
 class CRPPolicy:
     """A trained CRP model ready for the control loop. Build with `CRPPolicy.load(path)`.
 
@@ -121,6 +138,7 @@ class CRPPolicy:
         M: int = DEFAULT_M,
         alpha: float = DEFAULT_ALPHA,
         jit: bool = True,
+        fast: bool = True,
     ) -> None:
         check_checkpoint(checkpoint, expect_hand=spec)
         self.checkpoint = checkpoint
@@ -143,10 +161,20 @@ class CRPPolicy:
         self.n = n
         self.M, self.alpha = M, alpha
         self._agg = ChunkAggregator(mc.K, M, alpha)
-        self._net = _compile(checkpoint.build_model(), jit)
+        self.fast = fast
+        self._net = _compile(checkpoint.build_model(), jit, rows=M if fast else None)
         self._window = np.zeros((mc.H, mc.obs_dim), dtype=np.float32)
         self._obs = torch.from_numpy(self._window).unsqueeze(0)  # shares memory with the window
         self._lower, self._upper = spec.lower_array, spec.upper_array
+        # fast tick: x_n = x * obs_mul + obs_add and back as y * act_mul + act_add, the MinMax
+        # maps multiplied out; the M newest predictions' first M rows, newest first
+        obs, act = self.norm.obs, self.norm.action
+        self._obs_mul, self._obs_add = 2.0 / obs.scale, -2.0 * obs.lo / obs.scale - 1.0
+        self._act_mul, self._act_add = act.scale / 2.0, act.scale / 2.0 + act.lo
+        self._rows = np.zeros((M, M, mc.act_dim))
+        self._diag = np.arange(M)
+        w = self._agg.weights
+        self._mix = [w[:k] / w[:k].sum() for k in range(M + 1)]  # normalized weights of k predictions
         self.reset()
 
     @classmethod
@@ -158,37 +186,41 @@ class CRPPolicy:
         alpha: float = DEFAULT_ALPHA,
         expect_layout: str | None = None,
         jit: bool = True,
+        fast: bool = True,
     ) -> CRPPolicy:
         """Load a checkpoint. With `hand_spec` (or else the registry spec of the checkpoint's hand),
-        a checkpoint for another hand or joint order raises CheckpointMismatchError."""
+        a checkpoint for another hand or joint order raises CheckpointMismatchError.
+        `fast=False` runs the reference tick (see the module docstring)."""
         ckpt = load_checkpoint(path, expect_hand=hand_spec, expect_layout=expect_layout)
         spec = hand_spec if hand_spec is not None else get_hand(ckpt.hand)
-        return cls(ckpt, spec, M=M, alpha=alpha, jit=jit)
+        return cls(ckpt, spec, M=M, alpha=alpha, jit=jit, fast=fast)
 
     def reset(self) -> None:
         """Forget the history, the previous operator command and the pending predictions."""
         self._fresh = True
         self._prev_cmd: np.ndarray | None = None
         self._agg.reset()
+        self._n_rows = 0  # predictions in self._rows
         self.wrist_target: tuple[np.ndarray, np.ndarray] | None = None
 
-    def _frame(self, state: HandState, q_cmd, goal, wrist) -> np.ndarray:
+    def _frame(self, state: HandState, q_cmd, goal, wrist, check=_vector) -> np.ndarray:
+        """The un-normalized observation frame (D,); `check` validates and converts each input."""
         n, lay = self.n, self._lay
-        kw = {"q": _vector(state.q, n, "state.q")}
+        kw = {"q": check(state.q, n, "state.q")}
         if lay.current:
-            kw["current"] = _vector(state.current, n, "state.current")
+            kw["current"] = check(state.current, n, "state.current")
         if lay.intent:
-            cmd = _vector(q_cmd, n, "q_cmd")
+            cmd = check(q_cmd, n, "q_cmd")
             kw["v_intent"] = np.zeros(n) if self._prev_cmd is None else cmd - self._prev_cmd
             self._prev_cmd = cmd
         if lay.observes_wrist:
             if wrist is None or len(wrist) != 2:
                 raise PolicyError(f"layout {self.layout} needs wrist=(pos (3,), quat wxyz (4,))")
-            kw["wrist_pos"] = _vector(wrist[0], 3, "wrist pos")
-            kw["wrist_quat"] = _vector(wrist[1], 4, "wrist quat")
+            kw["wrist_pos"] = check(wrist[0], 3, "wrist pos")
+            kw["wrist_quat"] = check(wrist[1], 4, "wrist quat")
         if lay.policy:
-            kw["goal"] = _vector(goal, 9, "goal")
-        return self.norm.obs.normalize(observation_frame(lay, **kw))
+            kw["goal"] = check(goal, 9, "goal")
+        return observation_frame(lay, **kw)
 
     def __call__(
         self,
@@ -198,7 +230,38 @@ class CRPPolicy:
         wrist: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray:
         """One control tick -> CRP (n,) rad, clamped to the joint limits. Raises PolicyError."""
-        frame = self._frame(state, q_cmd, goal, wrist)
+        if not self.fast:
+            return self._reference_tick(state, q_cmd, goal, wrist)
+        frame = self._frame(state, q_cmd, goal, wrist, check=_fast_vector)
+        frame = frame * self._obs_mul
+        frame += self._obs_add
+        w = self._window
+        if self._fresh:
+            w[:] = frame  # first-frame padding, as in training
+            self._fresh = False
+        else:
+            w[:-1] = w[1:]
+            w[-1] = frame
+        with torch.inference_mode():
+            rows = self._net(self._obs).numpy()  # (M, A) float32, entries 0..M-1 of the new chunk
+        if not math.isfinite(float(rows.sum())):
+            raise PolicyError(f"checkpoint {self.checkpoint.path} predicted a non-finite CRP chunk")
+        # aggregation: prediction m (m ticks old, newest first) contributes its entry m
+        r = self._rows
+        r[1:] = r[:-1]
+        r[0] = rows
+        k = self._n_rows = min(self._n_rows + 1, self.M)
+        d = self._diag[:k]
+        action = self._mix[k] @ r[d, d]
+        action *= self._act_mul
+        action += self._act_add
+        if self._lay.policy:
+            self.wrist_target = (action[self.n : self.n + 3].copy(), rot6d_to_quat(action[self.n + 3 :]))
+        return np.minimum(np.maximum(action[: self.n], self._lower), self._upper)
+
+    def _reference_tick(self, state: HandState, q_cmd, goal, wrist) -> np.ndarray:
+        """The tick spelled out: the whole chunk, `ChunkAggregator`, the `MinMax` maps."""
+        frame = self.norm.obs.normalize(self._frame(state, q_cmd, goal, wrist))
         if self._fresh:
             self._window[:] = frame  # first-frame padding, as in training
             self._fresh = False

@@ -174,14 +174,64 @@ def test_policy_tick_matches_the_spelled_out_computation(tmp_path, layout):
     path = make_checkpoint(tmp_path / "p.pt", layout, "leap", seed=1)
     ticks = states("leap", 14, seed=1)  # longer than H: the window slides
     expected = _reference_run(path, ticks, M=3, alpha=0.6)
-    for jit in (False, True):
-        policy = CRPPolicy.load(path, M=3, alpha=0.6, jit=jit)
+    for jit, fast in ((False, False), (True, False), (False, True), (True, True)):
+        policy = CRPPolicy.load(path, M=3, alpha=0.6, jit=jit, fast=fast)
         got = [policy(s, q_cmd=c) for s, c in ticks]
         for t, (a, b) in enumerate(zip(got, expected)):
-            np.testing.assert_allclose(a, b, atol=1e-5, err_msg=f"tick {t}, jit={jit}")
+            np.testing.assert_allclose(a, b, atol=1e-5, err_msg=f"tick {t}, jit={jit}, fast={fast}")
         policy.reset()  # a reset policy repeats its first run
         np.testing.assert_allclose(policy(*ticks[0][:1], q_cmd=ticks[0][1]), expected[0], atol=1e-5)
         assert policy.wrist_target is None
+
+
+SHIPPED = sorted((Path(__file__).resolve().parents[1] / "crp" / "checkpoints").glob("*.pt"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_fast_tick_gives_the_reference_q_ref_on_a_shipped_checkpoint(path):
+    """crp.inference.FirstRows and the fast tick against the reference tick (the model's own
+    forward on the whole chunk): 50 seeded random ticks, the same q_ref within float32 rounding."""
+    fast, ref = CRPPolicy.load(path), CRPPolicy.load(path, fast=False)
+    rng = np.random.default_rng(5)
+    wrist = (np.array([0.0, -0.15, 0.3]), np.array([1.0, 0.0, 0.0, 0.0]))
+    for t, (state, q_cmd) in enumerate(states(fast.hand_name, 50, seed=3)):
+        if fast._lay.observes_wrist:
+            pos = wrist[0] + rng.normal(0, 0.01, 3)
+            quat = wrist[1] + rng.normal(0, 0.05, 4)
+            wrist = (pos, quat / np.linalg.norm(quat))
+        kw = {"wrist": wrist} if fast._lay.observes_wrist else {}
+        np.testing.assert_allclose(
+            fast(state, q_cmd=q_cmd, **kw),
+            ref(state, q_cmd=q_cmd, **kw),
+            rtol=0,
+            atol=1e-5,
+            err_msg=f"tick {t}",
+        )
+
+
+@pytest.mark.parametrize(
+    ("cfg", "rows"),
+    [
+        (dict(n_layers=1, n_heads=2), 1),
+        (dict(n_layers=2, n_heads=4, conv_kernel=5), 3),
+        (dict(n_layers=3, n_heads=1, K=6, H=4), 6),
+    ],
+)
+def test_first_rows_are_the_models_chunk_rows(cfg, rows):
+    from crp.inference import FirstRows
+
+    small = {**SMALL, **cfg}
+    torch.manual_seed(2)
+    model = CRPModel(ModelConfig(obs_dim=7, act_dim=5, n_current=3, **small)).eval()
+    for p in model.parameters():  # trained-looking biases: every folded bias matters
+        p.data.add_(0.1 * torch.randn_like(p))
+    obs = torch.randn(1, model.cfg.H, 7)
+    with torch.no_grad():
+        want = model(obs).chunk[0, :rows]
+        got = FirstRows(model, rows).eval()(obs)
+    torch.testing.assert_close(got, want, rtol=0, atol=2e-6)
+    with pytest.raises(PolicyError, match="rows must be in 1..K"):
+        FirstRows(model, model.cfg.K + 1)
 
 
 def test_policy_clamps_to_the_joint_limits(tmp_path):
