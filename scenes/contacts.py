@@ -2,7 +2,8 @@
 
 `contact_normal_forces(model, data, bodies_a, bodies_b)` lists the normal force of every contact
 between two sets of bodies; `max_contact_normal_force` takes the largest over geom masks in one
-pass; `Deformation(bound, hand_bodies)` tracks the peak hand contact force on a fragile object and
+pass, `max_normal_force_per_group` the largest per geom group (every object at once);
+`Deformation(bound, hand_bodies)` tracks the peak hand contact force on a fragile object and
 applies its permanent set (pads sink in, colour turns red). Forces are N, lengths m.
 """
 
@@ -68,6 +69,35 @@ def max_contact_normal_force(
     return float(np.abs(data.efc_force[adr]).max()) if adr.size else 0.0
 
 
+def max_normal_force_per_group(
+    model: mujoco.MjModel, data: mujoco.MjData, geoms_a: np.ndarray, group: np.ndarray, n_groups: int
+) -> np.ndarray:
+    """(n_groups,) N: per group g, `max_contact_normal_force(model, data, geoms_a, group == g)`,
+    all in one pass over the contacts. geoms_a: bool (ngeom,); group: int (ngeom,), a geom's group
+    in 0..n_groups-1 or -1 for none (groups are disjoint: one object's geoms each)."""
+    out = np.zeros(n_groups)
+    n = data.ncon
+    if n == 0:
+        return out
+    geom = data.contact.geom[:n]
+    g1, g2 = geom[:, 0], geom[:, 1]
+    # the group of the contact's other geom where one side is in geoms_a (a hand geom is in no group)
+    other = np.where(geoms_a[g1], group[g2], np.where(geoms_a[g2], group[g1], -1))
+    hit = other >= 0
+    if not hit.any():
+        return out
+    if model.opt.cone != mujoco.mjtCone.mjCONE_ELLIPTIC:
+        f6 = np.zeros(6)
+        for i in np.flatnonzero(hit):
+            mujoco.mj_contactForce(model, data, int(i), f6)
+            out[other[i]] = max(out[other[i]], abs(f6[0]))
+        return out
+    adr = data.contact.efc_address[:n]
+    hit &= adr >= 0
+    np.maximum.at(out, other[hit], np.abs(data.efc_force[adr[hit]]))
+    return out
+
+
 class Deformation:
     """Permanent deformation of one object from the peak hand contact force on it.
 
@@ -104,7 +134,11 @@ class Deformation:
                 np.isin(model.geom_bodyid, self.hand_bodies),
                 np.isin(model.geom_bodyid, self.bound.bodies),
             )
-        force = max_contact_normal_force(model, data, *self._geoms)
+        return self.record(model, max_contact_normal_force(model, data, *self._geoms))
+
+    def record(self, model: mujoco.MjModel, force: float) -> float:
+        """Take `force` (N) as this instant's largest hand contact force on the object (read by the
+        caller, as `update` would) and grow the set; returns it."""
         self.peak_force = max(self.peak_force, force)
         if self.spec.yield_force is not None and force > self.spec.yield_force:
             new_set = (force - self.spec.yield_force) * self.spec.plastic_per_newton

@@ -93,6 +93,12 @@ class CupStackScene(HandObjectScene, Scene):
         self.stand_ids = [
             mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"stand{i}") for i in range(self.n_cups)
         ]
+        # per body: the index of the cup it belongs to (-1: none), whether it is the hand's
+        self._cup_of_body = np.full(self.model.nbody, -1)
+        for i, name in enumerate(self.names):
+            self._cup_of_body[self.objects[name].bodies] = i
+        self._hand_body = np.zeros(self.model.nbody, bool)
+        self._hand_body[self.hand_bodies] = True
 
     # --- building ---------------------------------------------------------------
     def _add_objects(self, mjspec) -> list[PlacedObject]:
@@ -168,9 +174,9 @@ class CupStackScene(HandObjectScene, Scene):
     def touching_links(self, name: str) -> np.ndarray:
         """Hand bodies in contact with cup `name` now."""
         b1, b2 = self._contact_bodies()
-        cup = self.objects[name].bodies
-        links = np.concatenate([b1[np.isin(b2, cup)], b2[np.isin(b1, cup)]])
-        return np.unique(links[np.isin(links, self.hand_bodies)])
+        k, cup_of = self.names.index(name), self._cup_of_body
+        links = np.concatenate([b1[cup_of[b2] == k], b2[cup_of[b1] == k]])
+        return np.unique(links[self._hand_body[links]])
 
     def link_heights(self, name: str, links: np.ndarray) -> np.ndarray:
         """m, heights of hand bodies `links` along cup `name`'s axis, from its centre."""
@@ -181,11 +187,9 @@ class CupStackScene(HandObjectScene, Scene):
     def on_other_cup(self, name: str) -> bool:
         """Does cup `name` touch another cup (it has been set down on the tower)?"""
         b1, b2 = self._contact_bodies()
-        mine = self.objects[name].bodies
-        others = np.concatenate([self.objects[o].bodies for o in self.names if o != name])
-        return bool(
-            np.any((np.isin(b1, mine) & np.isin(b2, others)) | (np.isin(b2, mine) & np.isin(b1, others)))
-        )
+        k = self.names.index(name)
+        c1, c2 = self._cup_of_body[b1], self._cup_of_body[b2]
+        return bool(np.any(((c1 == k) & (c2 >= 0) & (c2 != k)) | ((c2 == k) & (c1 >= 0) & (c1 != k))))
 
     def grip_shift(self, name: str) -> float:
         """m, how far the cup has slid along its axis through the links that held it at pickup (the

@@ -27,7 +27,7 @@ import numpy as np
 from hands.errors import CatStudioError, SpecMismatchError
 from hands.mjcf import PALM_BODY, WRIST_BODY, WRIST_TARGET
 from hands.spec import HandSpec
-from scenes.contacts import Deformation, contact_normal_forces
+from scenes.contacts import Deformation, max_contact_normal_force, max_normal_force_per_group
 from scenes.objects import PAD_THICKNESS, ObjectSpec, ObjectSpecError
 
 TABLE_TOP = 0.0  # m, world z of the table surface
@@ -410,7 +410,13 @@ class HandObjectScene:
         self.table_geom = _id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "table") if self.table else None
         self.deformation = {n: Deformation(b, self.hand_bodies) for n, b in self.objects.items()}
         self._force = {n: 0.0 for n in self.objects}
-        self._digit_bodies: tuple[np.ndarray, np.ndarray] | None = None
+        # per-tick force reads in one pass: hand geoms, and each object's index for its geoms
+        self._hand_geoms = np.isin(self.model.geom_bodyid, self.hand_bodies)
+        self._object_of_geom = np.full(self.model.ngeom, -1)
+        for i, b in enumerate(self.objects.values()):
+            self._object_of_geom[np.isin(self.model.geom_bodyid, b.bodies)] = i
+        self._object_geoms = {n: self._object_of_geom == i for i, n in enumerate(self.objects)}
+        self._digit_geoms: tuple[np.ndarray, np.ndarray] | None = None
         self.seed = 0
 
     # subclass hooks
@@ -459,8 +465,11 @@ class HandObjectScene:
         q_sent = self.hand.command(cmd.q_ref)
         self.hand.set_wrist_target(cmd.wrist_pos, cmd.wrist_quat)
         self.hand.step(1)
-        for name, d in self.deformation.items():
-            self._force[name] = d.update(self.model, self.data)
+        forces = max_normal_force_per_group(
+            self.model, self.data, self._hand_geoms, self._object_of_geom, len(self.objects)
+        )
+        for (name, d), force in zip(self.deformation.items(), forces.tolist()):
+            self._force[name] = d.record(self.model, force)  # what d.update would read, all at once
         self.steps += 1
         self._update()
         return q_sent
@@ -484,16 +493,14 @@ class HandObjectScene:
         Read from the current sim state (the end of the last tick); a finger's bodies are those of
         `SimHand.finger_bodies` (from the spec's joints, so any model source works).
         """
-        if self._digit_bodies is None:
+        if self._digit_geoms is None:
             groups = self.hand.finger_bodies()
             thumb = groups.pop("thumb")
-            self._digit_bodies = (np.concatenate(list(groups.values())), thumb)
-        bodies = self.objects[name].bodies
-        out = []
-        for group in self._digit_bodies:
-            f = contact_normal_forces(self.model, self.data, group, bodies)
-            out.append(float(f.max()) if f.size else 0.0)
-        return out[0], out[1]
+            bodies = (np.concatenate(list(groups.values())), thumb)
+            self._digit_geoms = tuple(np.isin(self.model.geom_bodyid, b) for b in bodies)
+        obj = self._object_geoms[name]
+        fingers, thumb = (max_contact_normal_force(self.model, self.data, g, obj) for g in self._digit_geoms)
+        return fingers, thumb
 
     def in_hand(self, name: str, threshold: float = 0.02) -> bool:
         """Sim state: does the hand touch object `name` with more than `threshold` N?"""

@@ -230,6 +230,43 @@ def test_the_foam_cups_force_read_is_the_per_contact_number():
     assert touching > 30
 
 
+def test_the_one_pass_force_reads_are_the_per_contact_numbers():
+    """`HandObjectScene.step` reads every object's hand force in one pass over the contacts
+    (`max_normal_force_per_group`) and `digit_forces` from geom masks; on cup_stack (four cups,
+    the hand on one while cups touch their stands and each other) both equal the per-contact scan
+    on every tick, and the one-pass read equals it with pyramidal cones too."""
+    from scenes.contacts import contact_normal_forces, max_normal_force_per_group
+
+    scene = make_scene("cup_stack", 0)
+    op = make_operator("demonstrator", scene)
+    scene.reset(0)
+    op.reset(scene, 0)
+    m, d = scene.model, scene.data
+    groups = scene.hand.finger_bodies()
+    thumb = groups.pop("thumb")
+    fingers = np.concatenate(list(groups.values()))
+
+    def scan(a, b) -> float:
+        f = contact_normal_forces(m, d, a, b)
+        return float(f.max()) if f.size else 0.0
+
+    touching = 0
+    while touching <= 30 or scene.contact_force("cup1") == 0.0:  # on to a tick in contact
+        assert scene.time < 20.0, "the demonstrator never held cup1"
+        cmd = op.act(scene)
+        scene.step(SceneCommand(scene.hand.spec.clip(cmd.q_cmd), cmd.wrist_pos, cmd.wrist_quat))
+        for name, b in scene.objects.items():
+            assert scene.contact_force(name) == scan(scene.hand_bodies, b.bodies), (name, scene.time)
+        bodies = scene.objects["cup1"].bodies
+        assert scene.digit_forces("cup1") == (scan(fingers, bodies), scan(thumb, bodies)), scene.time
+        touching += scene.contact_force("cup1") > 0
+    m.opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    mujoco.mj_forward(m, d)
+    got = max_normal_force_per_group(m, d, scene._hand_geoms, scene._object_of_geom, len(scene.objects))
+    want = [scan(scene.hand_bodies, b.bodies) for b in scene.objects.values()]
+    assert got.tolist() == want and max(want) > 0
+
+
 def test_an_unstable_simulation_is_an_error_not_a_silent_reset():
     """MuJoCo answers a huge acceleration by resetting the state and printing a warning; the scene
     must raise instead, naming the body, so no metric is read from a state that jumped."""
