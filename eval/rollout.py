@@ -97,9 +97,11 @@ def run_episode(
                     f"scene {scene.name} not done after {frames} frames ({frames * dt:.1f} s, "
                     f"time_limit {scene.time_limit} s)"
                 )
-            # the privileged extras cost time: measured only when they are recorded
+            # the privileged extras cost time: measured only when they are recorded, and the hand
+            # state only read where the assist or the recorder takes it
             measured = measure_scene(scene) if recorder is not None else None
-            state = measured.state if measured is not None else scene.hand.read()
+            if assist is not None:
+                state = measured.state if measured is not None else scene.hand.read()
             cmd = operator.act(scene)
             q_ref = cmd.q_cmd if assist is None else assist(state, cmd.q_cmd, wrist=scene.hand.wrist_pose())
             q_sent = scene.step(
