@@ -57,6 +57,10 @@ class _Layer(nn.Module):
             or attn.in_proj_bias is None
             or attn.bias_k is not None
             or not attn.batch_first
+            or any(
+                m.bias is None
+                for m in (attn.out_proj, layer.linear1, layer.linear2, layer.norm1, layer.norm2)
+            )
         ):
             raise PolicyError("FirstRows covers post-norm ReLU layers with a packed in-projection only")
         d, h = attn.embed_dim, attn.num_heads
