@@ -243,7 +243,8 @@ class CRPPolicy:
             w[:-1] = w[1:]
             w[-1] = frame
         with torch.inference_mode():
-            rows = self._net(self._obs).numpy()  # (M, A) float32, entries 0..M-1 of the new chunk
+            # forward itself: the module call's Python wrapper costs ~10 us a tick
+            rows = self._net.forward(self._obs).numpy()  # (M, A) float32, entries 0..M-1 of the new chunk
         if not math.isfinite(float(rows.sum())):
             raise PolicyError(f"checkpoint {self.checkpoint.path} predicted a non-finite CRP chunk")
         # aggregation: prediction m (m ticks old, newest first) contributes its entry m
