@@ -4,7 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # torch 2.13.0 resolves to a CPU build on this machine's disk; installing it
-# first keeps pip from pulling a multi-GB CUDA build for the "torch>=2.2" range.
+# first keeps pip from pulling a multi-GB CUDA build for the "torch>=2.2" range
+# (the `cluster` extra's ray does not depend on torch, so it pulls none either).
 TORCH ?= torch==2.13.0
 
 .PHONY: studio test bench lint format browser clean-venv
@@ -13,7 +14,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "$(TORCH)"
-	$(BIN)/pip install -q -e ".[dev,leap,dex3,menagerie]"
+	$(BIN)/pip install -q -e ".[dev,leap,dex3,menagerie,cluster]"
 	touch $(STAMP)
 
 # Debian's chromium for the browser tests (Playwright cannot download one here).

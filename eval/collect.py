@@ -1,8 +1,12 @@
 """`cat-studio collect`: scripted demonstrations in sim, written as episode files.
 
 Each job (task, object, seed) runs `eval.rollout.run_episode` with the task's
-scripted operator and writes through `crp.recorder.Recorder`, in parallel
-worker processes (spawn: every worker builds its own MuJoCo scenes). Presets
+scripted operator and writes through `crp.recorder.Recorder`, on an engine
+(eval.engines): `--engine local` runs `--workers` spawned processes (every worker
+builds its own MuJoCo scenes and recorder once), `--engine ray` one Ray task per demo,
+whose worker records into a scratch folder of its own (`$CAT_STUDIO_SCRATCH` on that node,
+default the system temp dir) and returns the file, which this process (the driver) writes
+into `--out`: on a cluster the demos land on the driver's disk, no shared storage needed. Presets
 are the paper's dataset compositions (appendix "Dataset Details"), the same
 recipes `cat-studio eval` collects (eval.datasets):
   paper:  50 `grasp` demos for each of the 10 objects + 50 `free_space` (550)
@@ -13,9 +17,9 @@ File names are `<task>[_<object>]_s<seed>.h5`, so parallel workers never collide
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -23,6 +27,7 @@ from typing import Annotated, Literal
 import tyro
 
 from eval.datasets import PRESETS, Job, demo_jobs, make_jobs
+from eval.engines import Engine, LocalEngine, Task, check_flags, make_engine
 from hands.errors import CatStudioError
 from scenes import OBJECT_HELP, TASK_HELP
 
@@ -36,11 +41,15 @@ class Config:
     out: Path = Path("recordings/sim")  # output folder
     object: Annotated[str | None, tyro.conf.arg(help=OBJECT_HELP)] = None
     preset: Literal["paper", "bottle", "card"] | None = None  # a paper dataset composition
-    workers: int = 1  # worker processes (1: run in this process)
+    workers: int = 1  # worker processes (1: run in this process); --engine ray: a private Ray's CPUs
     seed: int = 0  # first seed; job i uses seed + i
     # scripted operator (scenes.make_operator); None: a preset's own (the grasp recipe's is
     # "corrective_split"), else "demonstrator"
     operator: str | None = None
+    engine: Literal["local", "ray"] = "local"  # where demos run: local processes, or Ray tasks (.[cluster])
+    # a running Ray cluster: "auto" (the one `ray start` began on this machine) or HOST:PORT; none: a
+    # private Ray with --workers CPUs. Every node needs this checkout installed (same code)
+    ray_address: str | None = None
 
     def validate(self) -> None:
         """Parse-time checks (`hands.argcheck`), run by `cat-studio` before anything is written."""
@@ -57,6 +66,7 @@ class Config:
         a.at_least(self, "workers", 1, 4 * (os.cpu_count() or 1))
         a.at_least(self, "seed", 0)
         a.out_dir(self, "out")
+        check_flags(self)
         try:
             jobs = plan_jobs(self)
         except CatStudioError as exc:
@@ -101,15 +111,28 @@ def plan_jobs(cfg: Config) -> list[Job]:
 _WORKER: dict = {}  # per process: out dir, recorder, scenes by (task, object)
 
 
-def _init_worker(out: str, parent: int | None = None) -> None:
+def _init_worker(out: str) -> None:
     from crp.recorder import Recorder
-    from eval.workers import die_with_parent
 
-    if parent is not None:
-        die_with_parent(parent)
     _WORKER.clear()
     _WORKER["recorder"] = Recorder(out)
     _WORKER["scenes"] = {}
+
+
+SCRATCH_ENV = "CAT_STUDIO_SCRATCH"  # where a Ray worker records before it returns the file
+
+
+def _init_gather_worker() -> None:
+    """A Ray worker's setup: a recorder into a scratch folder of its own on its node."""
+    import atexit
+    import shutil
+
+    base = os.environ.get(SCRATCH_ENV) or None
+    if base is not None:
+        Path(base).mkdir(parents=True, exist_ok=True)
+    scratch = tempfile.mkdtemp(prefix=f"cat-collect-{os.getpid()}-", dir=base)
+    atexit.register(shutil.rmtree, scratch, ignore_errors=True)  # a killed worker leaves it behind
+    _init_worker(scratch)
 
 
 def _run_job(job: Job) -> dict:
@@ -138,36 +161,71 @@ def _run_job(job: Job) -> dict:
     return result
 
 
-def collect(jobs: list[Job], out: Path, workers: int = 1, progress: bool = True) -> list[dict]:
-    """Run the jobs, `workers` processes at a time; returns one result dict per job."""
+def _run_job_gathered(job: Job) -> dict:
+    """`_run_job` on a worker that may be on another machine: the demo's file comes back as
+    `data` = (file name, bytes) and leaves the worker's scratch folder."""
+    result = _run_job(job)
+    if result["error"] is None:
+        path = Path(result.pop("path"))
+        result["data"] = (path.name, path.read_bytes())
+        path.unlink()
+    return result
+
+
+def _land(result: dict, out: Path) -> dict:
+    """Write a gathered demo into `out` under the name a local worker's recorder would have given
+    it (`<name>-2.h5` beside an existing file), atomically (a killed driver leaves no half file
+    under a final name), and give the result its path there."""
+    data = result.pop("data", None)
+    if data is None:
+        return result
+    name, content = data
+    stem, k = name.removesuffix(".h5"), 1
+    path = out / name
+    while path.exists() or path.with_name(path.name + ".partial").exists():
+        k += 1
+        path = out / f"{stem}-{k}.h5"
+    tmp = out / f".{path.name}.landing"
+    tmp.write_bytes(content)
+    tmp.replace(path)
+    result["path"] = str(path)
+    return result
+
+
+def collect(
+    jobs: list[Job], out: Path, workers: int = 1, progress: bool = True, engine: Engine | None = None
+) -> list[dict]:
+    """Run the jobs on `engine` (default: a local pool of `workers` processes); returns one result
+    dict per job, in the order they finished."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(total=len(jobs), desc="collect", unit="ep", disable=not progress)
-    results = []
-    if workers <= 1:
-        _init_worker(str(out))
-        try:
-            for job in jobs:
-                results.append(_run_job(job))
-                bar.update()
-        finally:
-            _WORKER["recorder"].close()
+    engine = engine or LocalEngine(workers)
+    if engine.remote:
+        task = Task(_run_job_gathered, setup=_init_gather_worker)
     else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(out), os.getpid())) as pool:
-            for res in pool.imap_unordered(_run_job, jobs):
-                results.append(res)
-                bar.update()
-            pool.close()
-            pool.join()  # workers' recorders are daemon threads: every job already waited for its file
-    bar.close()
+        task = Task(_run_job, setup=_init_worker, setup_args=(str(out),))
+    bar = tqdm(total=len(jobs), desc="collect", unit="ep", disable=not progress)
+    results, failed = [], 0
+    try:
+        for res in engine.map_unordered(task, jobs):
+            results.append(_land(res, out))
+            failed += res["error"] is not None
+            bar.set_postfix(ok=len(results) - failed, failed=failed, refresh=False)
+            bar.update()
+    finally:
+        bar.close()
+        if _WORKER.get("recorder") is not None:  # the in-process worker of a 1-worker local engine
+            _WORKER["recorder"].close()
+            _WORKER.clear()
+    # pool workers' recorders are daemon threads: every job already waited for its file
     return results
 
 
 def main(cfg: Config) -> int:
     jobs = plan_jobs(cfg)
-    results = collect(jobs, Path(cfg.out), workers=cfg.workers)
+    with make_engine(cfg.engine, cfg.workers, cfg.ray_address) as engine:
+        results = collect(jobs, Path(cfg.out), engine=engine)
     failed = [r for r in results if r["error"]]
     done = [r for r in results if not r["error"]]
     flags = [bool(r["success"]) for r in done if r.get("success") is not None]

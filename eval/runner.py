@@ -18,9 +18,13 @@ the operator, so any line of episodes.jsonl can be re-run alone.
 
 An experiment whose scene does not import, whose dataset could not be collected
 or whose model could not be trained is not dropped: the report shows it as
-"not available: <reason>" and every other experiment still runs. Models train
-`--workers` at a time (one torch thread each); episodes run in `--workers`
-processes. Sizes: `full` (the paper's counts; hours), `smoke` (every table in
+"not available: <reason>" and every other experiment still runs. Demos, models and
+episodes run on an engine (eval.engines): `--engine local` trains `--workers` models at a
+time (one torch thread each) and runs demos and episodes in `--workers` processes; `--engine
+ray` makes each of them a Ray task (`--ray-address` for a running cluster) with the same keys
+and files, so either engine resumes the other's run. On a cluster, --out must be at the same
+path on every node (shared storage: models read the demos, episodes the checkpoints; checked
+before the run starts). Sizes: `full` (the paper's counts; hours), `smoke` (every table in
 minutes, small models, wide intervals), `tiny` (the test suite's).
 """
 
@@ -28,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -36,6 +39,7 @@ from pathlib import Path
 from typing import Literal
 
 from eval.datasets import RECIPES_VERSION, Job, demo_jobs, get_recipe
+from eval.engines import Engine, LocalEngine, Task, WorkerLost, check_flags, make_engine
 from eval.experiments import EXPERIMENTS, EpisodeJob, ModelPlan, cli_names, expand_units, groups
 from eval.selection import read_selection, select_checkpoint, selection_seeds, selection_train_args
 from eval.sizes import SIZES, Sizes
@@ -60,7 +64,16 @@ class Config:
     """experiments to run (default: all): calibration cup_stack board_wipe bottle_hold card_pick ablations,
     or single ablations: agg kl_teleop kl_policy horizon"""
     workers: int = 2
-    """worker processes for collection, training and episodes"""
+    """worker processes for collection, training and episodes (--engine ray: a private Ray's CPUs)"""
+    engine: Literal["local", "ray"] = "local"
+    """where demos, models and episodes run: local worker processes, or Ray tasks (.[cluster] extra)"""
+    ray_address: str | None = None
+    """a running Ray cluster: "auto" (the one `ray start` began on this machine) or HOST:PORT; none: a
+    private Ray with --workers CPUs. Every node needs this checkout installed and --out at the same path"""
+    ray_model_cpus: int = 1
+    """--engine ray: CPUs (torch threads) each model training reserves on its node"""
+    ray_model_gpus: float = 0.0
+    """--engine ray: GPUs each model training reserves (> 0: it runs on a GPU node, on CUDA)"""
     seed: int = 0
     """base seed: dataset, training and trial seeds derive from it"""
     progress: bool = True
@@ -73,6 +86,11 @@ class Config:
         a.one_of(self, "only", [*CLI_EXPERIMENTS, *(e for e in EXPERIMENTS if e not in CLI_EXPERIMENTS)])
         a.at_least(self, "workers", 1, 4 * (os.cpu_count() or 1))
         a.at_least(self, "seed", 0)
+        check_flags(self)
+        a.at_least(self, "ray_model_cpus", 1)
+        a.at_least(self, "ray_model_gpus", 0)
+        if self.engine == "local" and (self.ray_model_cpus != 1 or self.ray_model_gpus != 0):
+            raise a.ConfigError("--ray-model-cpus/--ray-model-gpus need --engine ray")
 
     @property
     def sizes(self) -> Sizes:
@@ -121,7 +139,9 @@ def dataset_jobs(name: str, sizes: Sizes, seed: int) -> list[Job]:
 MAX_DEMO_FAILURE = 0.1  # a dataset with more failed demos than this share is not used
 
 
-def build_datasets(cfg: Config, names: set[str], log) -> tuple[dict[str, Path], dict[str, str], list[str]]:
+def build_datasets(
+    cfg: Config, names: set[str], log, engine: Engine | None = None
+) -> tuple[dict[str, Path], dict[str, str], list[str]]:
     """Collect the missing demos of each dataset.
 
     Returns (paths of usable datasets, {dataset: why it is not usable}, notes for the report).
@@ -137,7 +157,7 @@ def build_datasets(cfg: Config, names: set[str], log) -> tuple[dict[str, Path], 
         todo = [j for j in jobs if not (folder / f"{j.name}.h5").exists()]
         if todo:
             log(f"dataset {name}: collecting {len(todo)} of {len(jobs)} demos")
-            results = collect(todo, folder, workers=cfg.workers, progress=cfg.progress)
+            results = collect(todo, folder, progress=cfg.progress, engine=engine or LocalEngine(cfg.workers))
             errors = [r for r in results if r.get("error")]
             if errors:
                 first = errors[0]
@@ -248,14 +268,16 @@ def _train_one(args: tuple) -> tuple[str, str | None, str | None]:
 
 
 def build_models(
-    cfg: Config, plans: list[ModelPlan], data: dict[str, Path], log
+    cfg: Config, plans: list[ModelPlan], data: dict[str, Path], log, engine: Engine | None = None
 ) -> tuple[dict[str, Path], dict[str, str]]:
-    """Train the models not yet done (`workers` at a time, one torch thread each when parallel).
+    """Train the models not yet done on `engine` (default: `workers` local processes), one torch
+    thread each when parallel (on Ray: --ray-model-cpus threads, and --ray-model-gpus GPUs: CUDA).
 
     Returns (checkpoints by model name, {model: why it could not be trained}).
     """
+    engine = engine or LocalEngine(cfg.workers)
     paths, problems, todo = {}, {}, []
-    parallel = cfg.workers > 1
+    threads = cfg.ray_model_cpus if engine.remote else 1
     for plan in plans:
         if plan.dataset not in data:
             problems[plan.name] = f"model {plan.name}: its dataset {plan.dataset!r} is not available"
@@ -268,24 +290,18 @@ def build_models(
                 paths[plan.name] = out / (chosen["selected"] if chosen else "best.pt")
                 continue
         train_cfg = train_config(cfg, plan, data[plan.dataset], out)
-        if parallel:
-            train_cfg = dataclasses.replace(train_cfg, threads=1, progress=False)
+        if engine.parallel:
+            train_cfg = dataclasses.replace(train_cfg, threads=threads, progress=False)
+        if engine.remote and cfg.ray_model_gpus > 0:  # no silent CPU training on a GPU request
+            train_cfg = dataclasses.replace(train_cfg, device="cuda")
         select = (plan.dataset, selection_seeds(cfg.seed, cfg.sizes.select_trials)) if selecting else None
         todo.append((plan, train_cfg, select))
     if not todo:
         return paths, problems
     log(f"models: training {len(todo)} ({', '.join(p.name for p, _, _ in todo)})")
     args = [(plan.name, tc, sel) for plan, tc, sel in todo]
-    if parallel:
-        from eval.workers import die_with_parent
-
-        ctx = mp.get_context("spawn")
-        n = min(cfg.workers, len(args))
-        with ctx.Pool(n, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            results = list(pool.imap_unordered(_train_one, args))
-    else:
-        results = [_train_one(a) for a in args]
-    for name, best, error in results:
+    task = Task(_train_one, cpus=cfg.ray_model_cpus, gpus=cfg.ray_model_gpus)
+    for name, best, error in engine.map_unordered(task, args):
         if error:
             problems[name] = error
             log(error)
@@ -370,13 +386,9 @@ def run_job(job: EpisodeJob) -> dict:
     return out
 
 
-def _init_worker(parent: int | None = None) -> None:
+def _init_worker() -> None:
     import torch
 
-    from eval.workers import die_with_parent
-
-    if parent is not None:
-        die_with_parent(parent)
     torch.set_num_threads(1)
 
 
@@ -404,45 +416,35 @@ def _read_done(path: Path, log) -> dict[str, dict]:
     return done
 
 
-def run_episodes(cfg: Config, jobs: list[EpisodeJob], log) -> list[dict]:
-    """Run the jobs not yet in episodes.jsonl; returns every outcome of these jobs."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
+def run_episodes(cfg: Config, jobs: list[EpisodeJob], log, engine: Engine | None = None) -> list[dict]:
+    """Run the jobs not yet in episodes.jsonl on `engine` (default: `workers` local processes);
+    returns every outcome of these jobs."""
     from tqdm import tqdm
 
     path = cfg.out / "episodes.jsonl"
     done = _read_done(path, log)
     todo = [j for j in jobs if j.key not in done]
     log(f"episodes: {len(jobs) - len(todo)} done earlier, {len(todo)} to run")
+    engine = engine or LocalEngine(cfg.workers)
     bar = tqdm(total=len(todo), desc="eval", unit="ep", disable=not cfg.progress)
-    with path.open("a") as fh:
-
-        def keep(rec: dict) -> None:
-            done[rec["key"]] = rec
-            fh.write(json.dumps(rec) + "\n")
-            fh.flush()
-            bar.update()
-
-        if cfg.workers <= 1:
-            _init_worker()
-            for job in todo:
-                keep(run_job(job))
-        elif todo:
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(
-                cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),)
-            ) as pool:
-                futures = [pool.submit(run_job, job) for job in todo]
-                try:
-                    for fut in as_completed(futures):
-                        keep(fut.result())
-                except BrokenProcessPool as exc:
-                    raise EvalError(
-                        f"an episode worker process died ({exc}); {len(done)} outcomes are saved in {path}: "
-                        "rerun the same command to resume"
-                    ) from None
-    bar.close()
+    ok = failed = 0
+    try:
+        with path.open("a") as fh:
+            for rec in engine.map_unordered(Task(run_job, setup=_init_worker), todo):
+                done[rec["key"]] = rec
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+                failed += bool(rec.get("error"))
+                ok += not rec.get("error")
+                bar.set_postfix(ok=ok, failed=failed, refresh=False)
+                bar.update()
+    except WorkerLost as exc:
+        raise EvalError(
+            f"an episode worker died ({exc}); {len(done)} outcomes are saved in {path}: "
+            "rerun the same command to resume"
+        ) from None
+    finally:
+        bar.close()
     return [done[j.key] for j in jobs]
 
 
@@ -559,15 +561,19 @@ def main(cfg: Config) -> int:
         "recipes_version": RECIPES_VERSION,
     }
     _check_resume(cfg.out, identity)
-    log(f"eval size={size} experiments={','.join(experiments)} workers={cfg.workers}")
-    clock = WallClock(cfg.out)
-    try:
-        return _run(cfg, experiments, size, clock, log)
-    finally:
-        clock.close()
+    log(f"eval size={size} experiments={','.join(experiments)} workers={cfg.workers} engine={cfg.engine}")
+    with make_engine(cfg.engine, cfg.workers, cfg.ray_address) as engine:
+        if engine.remote:  # workers elsewhere, in another folder: every path they get is absolute
+            cfg = dataclasses.replace(cfg, out=cfg.out.resolve())
+        engine.check_shared(cfg.out)
+        clock = WallClock(cfg.out)
+        try:
+            return _run(cfg, experiments, size, clock, log, engine)
+        finally:
+            clock.close()
 
 
-def _run(cfg: Config, experiments: tuple[str, ...], size: str, clock: WallClock, log) -> int:
+def _run(cfg: Config, experiments: tuple[str, ...], size: str, clock: WallClock, log, engine: Engine) -> int:
     from eval.report import write_report
 
     units = expand_units(tuple(experiments))
@@ -588,9 +594,9 @@ def _run(cfg: Config, experiments: tuple[str, ...], size: str, clock: WallClock,
     clock.stage("calibration")  # the measured experiments' stage (its name in wall_time.json)
     live = [u for u in units if u not in unavailable and not EXPERIMENTS[u].measured]
     plans = models_for(tuple(live))
-    data, data_problems, notes = build_datasets(cfg, {p.dataset for p in plans}, log)
+    data, data_problems, notes = build_datasets(cfg, {p.dataset for p in plans}, log, engine)
     clock.stage("datasets")
-    models, model_problems = build_models(cfg, plans, data, log)
+    models, model_problems = build_models(cfg, plans, data, log, engine)
     clock.stage("models")
     for unit in live:
         for plan in EXPERIMENTS[unit].models():
@@ -599,7 +605,7 @@ def _run(cfg: Config, experiments: tuple[str, ...], size: str, clock: WallClock,
                 unavailable.setdefault(unit, why)
     live = [u for u in live if u not in unavailable]
     jobs = plan_episodes(cfg, tuple(live), models)
-    outcomes = run_episodes(cfg, jobs, log)
+    outcomes = run_episodes(cfg, jobs, log, engine)
     clock.stage("episodes")
     this_run = clock.this_run
     meta = {
@@ -619,6 +625,7 @@ def _run(cfg: Config, experiments: tuple[str, ...], size: str, clock: WallClock,
             k: sel for k, v in models.items() if (sel := read_selection(Path(v).parent)) is not None
         },
         "workers": cfg.workers,
+        "engine": cfg.engine,
         "wall_s_this_run": this_run,
         "wall_s_total": clock.total,
         "wall_segments": clock.segments,
