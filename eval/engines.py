@@ -180,6 +180,8 @@ class RayEngine(Engine):
 
     max_retries: how often Ray runs a task again whose worker or node died (Ray's default: 3).
     object_store_mb: a private Ray's object store (results are small: outcome records, demo files).
+    A cluster's nodes set their workers' priority themselves: `RAY_worker_niceness=0 ray start ...`
+    on a machine shared with other work (Ray's default, 15, lowers it).
     """
 
     name = "ray"
@@ -200,6 +202,11 @@ class RayEngine(Engine):
             kwargs: dict = dict(include_dashboard=False, logging_level="warning")
             if address is None:
                 kwargs.update(num_cpus=num_cpus, object_store_memory=object_store_mb * 2**20)
+                # Ray lowers its workers' priority by 15 by default (to keep its own daemons
+                # responsive on a node that runs nothing else); on a shared machine that starves
+                # them (measured here: 2.5x slower demos than the local pool's workers at load 5),
+                # so a private Ray's workers keep this process's priority, as the local pool's do
+                kwargs.update(_system_config={"worker_niceness": 0})
             elif num_cpus is not None:
                 raise EngineError(
                     f"num_cpus={num_cpus} sizes a private Ray only; the cluster at {address!r} has its own"

@@ -179,11 +179,14 @@ class TestPrivateRay:
             np.testing.assert_array_equal(a.action, b.action)
             np.testing.assert_array_equal(a.current, b.current)
         assert json.loads((runs["ray"] / "results.json").read_text())["meta"]["engine"] == "ray"
-        # the local engine resumes the Ray run: nothing is collected, trained or run again
-        cfg = E.Config(out=runs["ray"], size="tiny", only=only, workers=2, progress=False)
-        assert E.main(cfg) == 0
-        assert "episodes: 8 done earlier, 0 to run" in (runs["ray"] / "eval.log").read_text()
-        assert len((runs["ray"] / "episodes.jsonl").read_text().splitlines()) == 8
+        # each engine resumes the other's run: nothing is collected, trained or run again
+        for engine, out in (("local", runs["ray"]), ("ray", runs["local"])):
+            cfg = E.Config(out=out, size="tiny", only=only, workers=2, engine=engine, progress=False)
+            assert E.main(cfg) == 0
+            log = (out / "eval.log").read_text().split(f"engine={engine}")[-1]
+            assert "episodes: 8 done earlier, 0 to run" in log and "collecting" not in log
+            assert "models: training" not in log
+            assert len((out / "episodes.jsonl").read_text().splitlines()) == 8
 
 
 # --- a two-node cluster on this machine ------------------------------------------------------
