@@ -252,6 +252,9 @@ def _train_one(args: tuple) -> tuple[str, str | None, str | None]:
 
     name, train_cfg, select = args
     out = Path(train_cfg.out)
+    # decided here rather than when planned: a training that Ray runs again after its node died
+    # continues what the first attempt saved (a fresh start would find that run and refuse)
+    train_cfg = dataclasses.replace(train_cfg, resume=(out / "train_state.pt").exists())
     t0 = time.perf_counter()
     try:
         result = train(train_cfg)

@@ -99,6 +99,29 @@ def test_local_pool_sets_each_worker_up_once():
     assert len({pid for _, pid, _ in results}) <= 2 and os.getpid() not in {pid for _, pid, _ in results}
 
 
+def test_a_training_run_again_continues_what_its_first_attempt_saved(tmp_path, monkeypatch):
+    """Ray runs a task again whose node died; a training planned as a fresh start must then
+    continue the run the first attempt left (a fresh start would refuse that folder)."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    import crp.train
+    from eval import runner as E
+
+    seen = []
+    monkeypatch.setattr(
+        crp.train, "train", lambda cfg: seen.append(cfg.resume) or SimpleNamespace(best_path=cfg.out)
+    )
+    cfg = E.Config(out=tmp_path, size="tiny", workers=1, progress=False)
+    plan = E.ModelPlan("wipe_current", "wipe", "teleop_wrist")
+    train_cfg = dataclasses.replace(E.train_config(cfg, plan, tmp_path, tmp_path / "m"), resume=False)
+    (tmp_path / "m").mkdir()
+    assert E._train_one(("wipe_current", train_cfg, None))[2] is None
+    (tmp_path / "m" / "train_state.pt").write_bytes(b"")  # what an attempt cut off leaves
+    assert E._train_one(("wipe_current", train_cfg, None))[2] is None
+    assert seen == [False, True]
+
+
 # --- a private Ray in this process (ray.init with 2 CPUs) ------------------------------------
 
 
