@@ -4,7 +4,7 @@ The Ray tests need the optional `cluster` extra (`pip install -e ".[cluster]"`, 
 installs) and skip without it. They are kept small for a shared 2-core machine: a private Ray with
 2 CPUs runs a tiny evaluation that the local pool also runs; a two-node cluster on this machine
 (`ray start --head` and a second `ray start --address`, one CPU each) loses a driver that is
-killed while its task runs, then runs a 6-demo collect and loses its second node mid-run. No
+killed while its task runs, then runs a 10-demo collect and loses its second node mid-run. No
 timing assertions: every wait is a bounded poll for a state.
 """
 
@@ -336,20 +336,24 @@ def test_two_node_collect_survives_losing_a_node_mid_run(cluster):
     tmp = cluster["tmp"]
     scratch, out = tmp / "scratch_node2", tmp / "demos"
     node2 = Node(tmp / "node2.log", [f"--address={cluster['address']}", "--num-cpus=1"], scratch)
-    cmd = [sys.executable, "-m", "app.cli", "collect", "--task", "board_wipe", "--episodes", "6"]
+    cmd = [sys.executable, "-m", "app.cli", "collect", "--task", "board_wipe", "--episodes", "10"]
     cmd += ["--seed", "40", "--engine", "ray", "--ray-address", cluster["address"], "--out", str(out)]
     log = tmp / "collect.log"
     with log.open("w") as fh:
         driver = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=_env())
     try:
-        # kill the second node while one of its workers is recording a demo
-        deadline, in_flight = time.monotonic() + 300, []
+        # kill the second node while one of its workers is recording a demo: one that began since
+        # the previous look (a demo takes ~0.3 s or more, so it cannot be finished by the kill)
+        deadline, before, in_flight = time.monotonic() + 300, None, []
         while not in_flight:
             assert driver.poll() is None, f"collect ended before node 2 recorded a demo:\n{log.read_text()}"
             assert time.monotonic() < deadline, f"node 2 never recorded a demo:\n{log.read_text()[-3000:]}"
-            in_flight = sorted(scratch.glob("cat-collect-*/*.h5.partial"))
-            time.sleep(0.05)
+            now = set(scratch.glob("cat-collect-*/*.h5.partial"))
+            in_flight = sorted(now - before) if before is not None else []
+            before = now
+            time.sleep(0.02)
         node2.kill()
+        assert in_flight[0].exists()  # cut off: node 2 never finished that demo
         node2_workers = [int(p.name.split("-")[2]) for p in scratch.glob("cat-collect-*")]
         rc = driver.wait(timeout=400)
     finally:
@@ -357,8 +361,8 @@ def test_two_node_collect_survives_losing_a_node_mid_run(cluster):
         node2.kill()
     assert rc == 0, log.read_text()[-3000:]
     names = sorted(p.name for p in out.glob("*.h5"))
-    assert names == [f"board_wipe_s{s:06d}.h5" for s in range(40, 46)]
-    assert [read_episode(out / n).meta.seed for n in names] == list(range(40, 46))
+    assert names == [f"board_wipe_s{s:06d}.h5" for s in range(40, 50)]
+    assert [read_episode(out / n).meta.seed for n in names] == list(range(40, 50))
     lost = in_flight[0].name.removesuffix(".partial")
-    assert lost in names  # the demo cut off with node 2 was recorded again elsewhere (Ray's retry)
+    assert lost in names  # the demo cut off with node 2 was recorded again on the head (Ray's retry)
     assert node2_workers and not [pid for pid in node2_workers if _alive(pid)]
