@@ -20,10 +20,9 @@ import time
 
 import numpy as np
 import pytest
-from test_studio_browser import choose, free_port, own_browser_page, set_number, wait_until
+from test_studio_browser import choose, foam_cup_studio, own_browser_page, set_number, wait_until
 
 from app.feel import IDLE_RGB
-from app.studio import Config, Studio
 from teleop.assist import RETARGETING
 
 pytestmark = pytest.mark.browser
@@ -35,17 +34,7 @@ TRUTH = re.compile(
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
-    cfg = Config(
-        task="grasp",
-        object="foam_cup",
-        rerun="off",
-        http_port=free_port(),
-        out=tmp_path_factory.mktemp("recordings"),
-        view_hz=10.0,
-        open_browser=False,
-        live_plots=False,  # the plots' canvases cost the software-rendering browser; tested elsewhere
-    )
-    st = Studio(cfg).start()
+    st = foam_cup_studio(tmp_path_factory.mktemp("recordings"))
     yield st
     st.close()
 

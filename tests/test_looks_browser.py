@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_studio_browser import IMG, dismiss_notices, free_port, own_browser_page, wait_until
+from test_studio_browser import IMG, dismiss_notices, foam_cup_studio, own_browser_page, wait_until
 
-from app.studio import Config, Studio
 from scenes.scene_utils import quat_to_mat
 
 pytestmark = pytest.mark.browser
@@ -22,17 +21,7 @@ WIDTH, HEIGHT = 1280, 800
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
-    cfg = Config(
-        task="grasp",
-        object="foam_cup",
-        rerun="off",
-        http_port=free_port(),
-        out=tmp_path_factory.mktemp("recordings"),
-        view_hz=10.0,
-        open_browser=False,
-        live_plots=False,
-    )
-    st = Studio(cfg).start()
+    st = foam_cup_studio(tmp_path_factory.mktemp("recordings"))
     yield st
     st.close()
 

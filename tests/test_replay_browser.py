@@ -14,9 +14,8 @@ import re
 import numpy as np
 import pytest
 from test_rerun import collect
-from test_studio_browser import IMG, choose, dismiss_notices, free_port, own_browser_page, wait_until
+from test_studio_browser import IMG, choose, dismiss_notices, foam_cup_studio, own_browser_page, wait_until
 
-from app.studio import Config, Studio
 from crp.episode import SIM_MJ_QPOS, read_episode
 from teleop.assist import RETARGETING
 
@@ -28,18 +27,7 @@ PLAYING = re.compile(r"playing · ([\d.]+) / 10\.00 s · frame (\d+)/300")
 def studio(tmp_path_factory):
     out = tmp_path_factory.mktemp("recordings")
     take = collect(out)
-    cfg = Config(
-        task="grasp",
-        object="foam_cup",
-        seed=3,
-        rerun="off",
-        http_port=free_port(),
-        out=out,
-        view_hz=10.0,
-        open_browser=False,
-        live_plots=False,
-    )
-    st = Studio(cfg).start()
+    st = foam_cup_studio(out, seed=3)
     st.take = take
     yield st
     st.close()

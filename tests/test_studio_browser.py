@@ -117,6 +117,15 @@ def browser():
         b.close()
 
 
+def foam_cup_studio(out: Path, **overrides) -> Studio:
+    """A started studio on the grasp scene with the foam cup, Rerun off, the view at 10 Hz and the
+    plots off (the plots' canvases cost the software-rendering browser; tested where needed)."""
+    kwargs = dict(task="grasp", object="foam_cup", rerun="off", http_port=free_port(), out=out)
+    kwargs.update(view_hz=10.0, open_browser=False, live_plots=False)
+    kwargs.update(overrides)
+    return Studio(Config(**kwargs)).start()
+
+
 @contextlib.contextmanager
 def own_browser_page(studio, ready_text: str = "index_pip", height: int = 900):
     """A Chromium of its own with one page on `studio`, ready once `ready_text` shows and a client
