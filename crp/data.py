@@ -16,6 +16,12 @@ Per episode of T frames, n hand joints:
   operator command that is also the label) or "intent" (from /intent, the operator's own command
   before a demonstrator's correction, scenes.corrective recipe "split"; the label stays /action);
 - action frames: teleop layouts q_cmd (n); policy layouts [q_cmd (n), wrist target pos (3), rot6d (6)];
+- action reference (`action_ref`): "absolute" (the paper's: the chunk's joint targets as they are)
+  or "relative" (each chunk entry's hand joints minus the measured q at the chunk's first frame,
+  the window's last frame: the model predicts the offset from where the hand is, the PD error
+  that sets the grip force, so its normalized range is that offset's (~0.5 rad) rather than the
+  joint range's (~2-3 rad); wrist targets stay absolute). `crp.policy` adds the q of the tick a
+  chunk was predicted at back before it aggregates; the choice is stored with the normalization;
 - observation windows o[t-H+1 .. t], padded at the start by repeating frame 0;
 - action chunks a[t .. t+K-1]. At the episode end the chunk is padded by
   repeating the last action (as ACT does): the hand holds its final command, and
@@ -236,6 +242,18 @@ def motion_mask(chunks: np.ndarray, eps: float) -> np.ndarray:
     return disp > eps
 
 
+def relative_to_q(chunks: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(T, K, A) absolute chunks, (T, n) measured q -> the chunks with their first n (hand joint)
+    columns minus q at each chunk's first frame (`action_ref="relative"`); the input is untouched."""
+    out = np.array(chunks, dtype=np.float64)
+    n = np.shape(q)[-1]
+    out[..., :n] -= np.asarray(q, dtype=np.float64)[:, None, :]
+    return out
+
+
+ACTION_REFS = ("absolute", "relative")
+
+
 # --- normalization ----------------------------------------------------------------------
 @dataclass(frozen=True)
 class MinMax:
@@ -287,15 +305,31 @@ class Normalization:
     action: MinMax
     current: MinMax
 
+    action_ref: str = "absolute"  # ACTION_REFS: how action chunks are expressed (module docstring)
+
+    def __post_init__(self) -> None:
+        if self.action_ref not in ACTION_REFS:
+            raise DatasetError(
+                f"unknown action reference {self.action_ref!r}; available: {', '.join(ACTION_REFS)}"
+            )
+
+    @property
+    def relative(self) -> bool:
+        return self.action_ref == "relative"
+
     def to_dict(self) -> dict:
-        return {"obs": self.obs.to_dict(), "action": self.action.to_dict(), "current": self.current.to_dict()}
+        d = {"obs": self.obs.to_dict(), "action": self.action.to_dict(), "current": self.current.to_dict()}
+        if self.relative:  # absolute checkpoints keep the key set they always had
+            d["action_ref"] = self.action_ref
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> Normalization:
         missing = [k for k in ("obs", "action", "current") if k not in d]
         if missing:
             raise DatasetError(f"normalization statistics lack keys {missing}")
-        return cls(**{k: MinMax.from_dict(d[k]) for k in ("obs", "action", "current")})
+        stats = {k: MinMax.from_dict(d[k]) for k in ("obs", "action", "current")}
+        return cls(**stats, action_ref=str(d.get("action_ref", "absolute")))
 
 
 # --- dataset ----------------------------------------------------------------------------
@@ -419,11 +453,11 @@ def episode_arrays(
 
 
 def _samples(parts: list, H: int, K: int, norm: Normalization, motion_eps: float | None, D, A, n) -> Samples:
-    """Windows of `parts` [(episode index, obs, act, cur)] written straight into arrays sized once
+    """Windows of `parts` [(episode index, obs, act, cur, q)] written straight into arrays sized once
     (no list of per-episode windows to concatenate: the peak memory is the result, not twice it)."""
     keeps = [
         motion_mask(action_chunks(act, K), motion_eps) if motion_eps is not None else np.ones(len(act), bool)
-        for _, _, act, _ in parts
+        for _, _, act, _, _ in parts
     ]
     total = int(sum(int(k.sum()) for k in keeps))
     out = Samples(
@@ -433,13 +467,17 @@ def _samples(parts: list, H: int, K: int, norm: Normalization, motion_eps: float
         np.empty(total, np.int64),
     )
     at = 0
-    for (idx, obs, act, cur), keep in zip(parts, keeps):
+    for (idx, obs, act, cur, q), keep in zip(parts, keeps):
         # normalize per frame, then window: the same values, H (K) times less arithmetic
         m = int(keep.sum())
         obs_n = norm.obs.normalize(obs).astype(np.float32)
-        act_n = norm.action.normalize(act).astype(np.float32)
         out.obs[at : at + m] = history_windows(obs_n, H)[keep]
-        out.action[at : at + m] = action_chunks(act_n, K)[keep]
+        if norm.relative:  # per chunk: the offset depends on the chunk's first frame
+            offsets = relative_to_q(action_chunks(act, K)[keep], q[keep])
+            out.action[at : at + m] = norm.action.normalize(offsets)
+        else:
+            act_n = norm.action.normalize(act).astype(np.float32)
+            out.action[at : at + m] = action_chunks(act_n, K)[keep]
         out.current[at : at + m] = norm.current.normalize(cur[keep])
         out.episode[at : at + m] = idx
         at += m
@@ -457,6 +495,7 @@ def build_dataset(
     *,
     hand: str | None = None,
     intent_from: str = "command",
+    action_ref: str = "absolute",
     skip_invalid: bool = False,
 ) -> Dataset:
     """Read episode folders/files into normalized train/eval samples (see the module docstring).
@@ -472,6 +511,8 @@ def build_dataset(
     lay = get_layout(layout)
     if H < 1 or K < 1:
         raise DatasetError(f"H and K must be >= 1, got H={H}, K={K}")
+    if action_ref not in ACTION_REFS:
+        raise DatasetError(f"unknown action reference {action_ref!r}; available: {', '.join(ACTION_REFS)}")
     # one episode in memory at a time: each is read, validated and turned into its per-frame
     # arrays, then dropped (a paper-size set's episodes would otherwise all be held at once)
     files, per_ep, skipped = [], [], []
@@ -490,7 +531,7 @@ def build_dataset(
         any_intent |= ep.intent is not None
         if failed is None and not (skipped and not skip_invalid):
             try:
-                per_ep.append(episode_arrays(ep, lay, intent_from))
+                per_ep.append((*episode_arrays(ep, lay, intent_from), np.asarray(ep.qpos, np.float64)))
                 files.append(ep.path)
             except CatStudioError as exc:  # raised once every file is validated (invalid ones first)
                 failed = exc
@@ -508,10 +549,17 @@ def build_dataset(
             f"(first: {first_path})"
         )
     train_idx, eval_idx = split_episodes(len(files), eval_fraction, seed)
+    if action_ref == "relative":  # the statistics of what the model predicts: the chunks' offsets
+        ranges = [MinMax.fit(relative_to_q(action_chunks(per_ep[i][1], K), per_ep[i][3])) for i in train_idx]
+        lo, hi = np.min([r.lo for r in ranges], axis=0), np.max([r.hi for r in ranges], axis=0)
+        action_stats = MinMax(lo=lo, hi=hi)
+    else:
+        action_stats = MinMax.fit(np.concatenate([per_ep[i][1] for i in train_idx]))
     norm = Normalization(
         obs=MinMax.fit(np.concatenate([per_ep[i][0] for i in train_idx])),
-        action=MinMax.fit(np.concatenate([per_ep[i][1] for i in train_idx])),
+        action=action_stats,
         current=MinMax.fit(np.concatenate([per_ep[i][2] for i in train_idx])),
+        action_ref=action_ref,
     )
     train = _samples([(i, *per_ep[i]) for i in train_idx], H, K, norm, motion_eps, D, A, n)
     evals = _samples([(i, *per_ep[i]) for i in eval_idx], H, K, norm, motion_eps, D, A, n)
@@ -539,6 +587,7 @@ def build_dataset(
 
 
 __all__ = [
+    "ACTION_REFS",
     "LAYOUTS",
     "AbsentChannelError",
     "Dataset",
@@ -558,6 +607,7 @@ __all__ = [
     "motion_mask",
     "observation_frame",
     "quat_to_rot6d",
+    "relative_to_q",
     "rot6d_to_quat",
     "smooth_current",
     "split_episodes",

@@ -8,7 +8,10 @@ Per tick `policy(state, q_cmd=..., goal=..., wrist=...)`:
 3. predict a K-frame chunk (batch 1, latent zero) and aggregate, for the current tick, the
    M most recent predictions: q_exec = sum_m alpha^m q^(t-m)_t / sum_m alpha^m, m = 0 the
    newest, where q^(t-m)_t is entry m of the chunk predicted m ticks ago;
-4. denormalize and clamp the hand joints to the spec's limits.
+4. denormalize and clamp the hand joints to the spec's limits. A checkpoint trained with
+   `action_ref="relative"` (crp.data) predicts offsets from the measured q: each prediction gets
+   the q of the tick it was made at added back before it joins the average (so every entry of
+   the average is a joint target, as with absolute chunks).
 
 Teleop layouts need `q_cmd` (teleop_wrist layouts also `wrist`); policy layouts need `goal` (9,) and
 `wrist` = (pos (3,), quat wxyz (4,)), the measured wrist pose. Policy layouts also predict a wrist
@@ -171,7 +174,8 @@ class CRPPolicy:
         obs, act = self.norm.obs, self.norm.action
         self._obs_mul, self._obs_add = 2.0 / obs.scale, -2.0 * obs.lo / obs.scale - 1.0
         self._act_mul, self._act_add = act.scale / 2.0, act.scale / 2.0 + act.lo
-        self._rows = np.zeros((M, M, mc.act_dim))
+        self._relative = self.norm.relative
+        self._rows = np.zeros((M, M, mc.act_dim))  # denormalized: joint targets
         self._diag = np.arange(M)
         w = self._agg.weights
         self._mix = [w[:k] / w[:k].sum() for k in range(M + 1)]  # normalized weights of k predictions
@@ -207,6 +211,7 @@ class CRPPolicy:
         """The un-normalized observation frame (D,); `check` validates and converts each input."""
         n, lay = self.n, self._lay
         kw = {"q": check(state.q, n, "state.q")}
+        self._q = kw["q"]  # a relative checkpoint's chunk is an offset from it
         if lay.current:
             kw["current"] = check(state.current, n, "state.current")
         if lay.intent:
@@ -250,12 +255,13 @@ class CRPPolicy:
         # aggregation: prediction m (m ticks old, newest first) contributes its entry m
         r = self._rows
         r[1:] = r[:-1]
-        r[0] = rows
+        np.multiply(rows, self._act_mul, out=r[0])
+        r[0] += self._act_add
+        if self._relative:
+            r[0, :, : self.n] += self._q
         k = self._n_rows = min(self._n_rows + 1, self.M)
         d = self._diag[:k]
         action = self._mix[k] @ r[d, d]
-        action *= self._act_mul
-        action += self._act_add
         if self._lay.policy:
             self.wrist_target = (action[self.n : self.n + 3].copy(), rot6d_to_quat(action[self.n + 3 :]))
         return np.minimum(np.maximum(action[: self.n], self._lower), self._upper)
@@ -273,7 +279,10 @@ class CRPPolicy:
             chunk = self._net(self._obs)[0].numpy().astype(np.float64)
         if not np.all(np.isfinite(chunk)):
             raise PolicyError(f"checkpoint {self.checkpoint.path} predicted a non-finite CRP chunk")
-        action = self.norm.action.denormalize(self._agg.push(chunk))
+        chunk = self.norm.action.denormalize(chunk)
+        if self._relative:
+            chunk[:, : self.n] += self._q
+        action = self._agg.push(chunk)
         if self._lay.policy:
             self.wrist_target = (action[self.n : self.n + 3].copy(), rot6d_to_quat(action[self.n + 3 :]))
         return np.clip(action[: self.n], self._lower, self._upper)

@@ -111,6 +111,9 @@ class Config:
     """small-motion filter threshold (rad) for policy datasets; None keeps every chunk"""
     intent_from: Literal["command", "intent"] = "command"
     """teleop layouts: intent velocity from /action (the paper's) or from /intent (crp.data)"""
+    action_ref: Literal["absolute", "relative"] = "absolute"
+    """action chunks as joint targets (the paper's) or as offsets from the measured q at the chunk's
+    first frame (crp.data; the policy adds q back)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     seed: int = 0
     resume: bool = False
@@ -278,6 +281,7 @@ def _load_dataset(cfg: Config):
         seed=cfg.seed,
         motion_eps=cfg.motion_eps,
         intent_from=cfg.intent_from,
+        action_ref=cfg.action_ref,
         skip_invalid=cfg.skip_invalid,
     )
     if ds.skipped and int(os.environ.get("RANK", "0")) == 0:

@@ -218,6 +218,34 @@ def test_samples_against_hand_computed_windows_and_chunks(tmp_path):
     assert ds.train.obs.dtype == np.float32 and np.all(ds.train.episode == 0)
 
 
+def test_relative_actions_are_offsets_from_q_at_the_chunk_start(tmp_path):
+    """action_ref="relative": each chunk entry's joints minus the measured q of the chunk's first
+    frame (the window's last), normalized with the statistics of those offsets; the absolute
+    build of the same files gives back the same targets once q is added."""
+    for i in range(3):
+        _write(tmp_path / f"e{i}.h5", T=14, offset=0.2 * i, seed=i)
+    kw = dict(H=3, K=4, eval_fraction=0.34, seed=2)
+    rel = build_dataset(tmp_path, "teleop", action_ref="relative", **kw)
+    ab = build_dataset(tmp_path, "teleop", **kw)
+    assert rel.normalization.action_ref == "relative" and ab.normalization.action_ref == "absolute"
+    splits = ((rel.train, ab.train, rel.train_episodes), (rel.eval, ab.eval, rel.eval_episodes))
+    for split_r, split_a, names in splits:
+        q = np.concatenate([read_episode(n).qpos for n in names])
+        offsets = rel.normalization.action.denormalize(split_r.action.astype(np.float64))
+        targets = ab.normalization.action.denormalize(split_a.action.astype(np.float64))
+        np.testing.assert_allclose(offsets + q[:, None, :], targets, atol=1e-5)
+        np.testing.assert_array_equal(split_r.obs, split_a.obs)  # only the action changes
+    # the statistics are the training offsets' own range: every normalized entry in [-1, 1]
+    assert rel.train.action.min() == pytest.approx(-1.0, abs=1e-6)
+    assert rel.train.action.max() == pytest.approx(1.0, abs=1e-6)
+    d = rel.normalization.to_dict()
+    assert d["action_ref"] == "relative" and "action_ref" not in ab.normalization.to_dict()
+    back = type(rel.normalization).from_dict(d)
+    assert back.relative and not type(ab.normalization).from_dict(ab.normalization.to_dict()).relative
+    with pytest.raises(DatasetError, match="unknown action reference 'delta'"):
+        build_dataset(tmp_path, "teleop", action_ref="delta", **kw)
+
+
 def test_streamed_build_equals_the_per_episode_windows_concatenated(tmp_path):
     """build_dataset reads one episode at a time and fills its arrays in place; the samples are
     exactly the per-episode windows and chunks of the training split, concatenated in order."""

@@ -37,6 +37,7 @@ def make_checkpoint(path: Path, layout: str = "teleop", hand: str = "leap", seed
         obs=MinMax(lo=-rng.uniform(0.5, 2, cfg.obs_dim), hi=rng.uniform(0.5, 2, cfg.obs_dim)),
         action=MinMax(lo=norm_kw.get("act_lo", act_lo), hi=norm_kw.get("act_hi", act_hi)),
         current=MinMax(lo=-np.ones(n), hi=np.ones(n)),
+        action_ref=norm_kw.get("action_ref", "absolute"),
     )
     return save_checkpoint(
         path,
@@ -182,6 +183,33 @@ def test_policy_tick_matches_the_spelled_out_computation(tmp_path, layout):
         policy.reset()  # a reset policy repeats its first run
         np.testing.assert_allclose(policy(*ticks[0][:1], q_cmd=ticks[0][1]), expected[0], atol=1e-5)
         assert policy.wrist_target is None
+
+
+def test_a_relative_checkpoint_adds_the_q_of_each_prediction_back(tmp_path):
+    """action_ref="relative": prediction m ticks old is an offset from the q measured m ticks ago;
+    the tick adds that q back to each before the average (fast and reference ticks alike)."""
+    spec = get_hand("leap")
+    n = spec.n_joints
+    lo, hi = -0.3 * np.ones(n), 0.3 * np.ones(n)
+    rel = make_checkpoint(tmp_path / "rel.pt", seed=4, act_lo=lo, act_hi=hi, action_ref="relative")
+    # the same net, its offsets read as targets
+    ab = make_checkpoint(tmp_path / "abs.pt", seed=4, act_lo=lo, act_hi=hi)
+    ticks = states("leap", 12, seed=4)
+    w = 0.5 ** np.arange(3)
+    for fast in (True, False):
+        p_rel, p_abs = CRPPolicy.load(rel, fast=fast), CRPPolicy.load(ab, fast=fast)
+        assert p_rel.norm.relative and not p_abs.norm.relative
+        qs = []
+        for t, (state, q_cmd) in enumerate(ticks):
+            qs.insert(0, state.q)
+            k = min(t + 1, 3)
+            # p_abs (joints unclamped: offsets lie inside the limits' span) gives the average of the
+            # offsets; the relative policy adds the weighted q of the ticks they were predicted at
+            offset_avg = p_abs(state, q_cmd=q_cmd)
+            q_avg = (w[:k, None] * np.stack(qs[:k])).sum(axis=0) / w[:k].sum()
+            want = np.clip(offset_avg + q_avg, spec.lower_array, spec.upper_array)
+            got = p_rel(state, q_cmd=q_cmd)
+            np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f"tick {t}, fast={fast}")
 
 
 SHIPPED = sorted((Path(__file__).resolve().parents[1] / "crp" / "checkpoints").glob("*.pt"))
