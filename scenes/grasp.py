@@ -563,6 +563,7 @@ class FreeMotion(TaskOperator):
     """
 
     P_SLIDER, P_HOLD = 0.4, 0.15  # shares of the legs
+    HOLD_S = (0.4, 1.5)  # s, how long a hold lasts
 
     def setup(self, scene) -> None:
         self.spec = scene.hand.spec
@@ -577,7 +578,7 @@ class FreeMotion(TaskOperator):
         kind = rng.uniform()
         if kind < self.P_HOLD:
             self.q_b, self.w_b = self.q_a.copy(), self.w_a.copy()
-            self.leg_t, self.leg_T = 0.0, rng.uniform(0.4, 1.5)
+            self.leg_t, self.leg_T = 0.0, rng.uniform(*self.HOLD_S)
             return
         self.w_b = self.home + rng.uniform([-0.1, -0.1, -0.1], [0.1, 0.1, 0.05])
         if kind < self.P_HOLD + self.P_SLIDER:
@@ -622,6 +623,15 @@ class FreeCorrectiveSplit(FreeCorrective):
     privileged_kind = True
 
 
+class FreeCorrectiveHolds(FreeCorrectiveSplit):
+    """Free space for the idle-drift study (README, "Known problem"): mostly holds of 1-5 s at
+    zero intent, between joint-space moves; no grasp-slider legs."""
+
+    name = "corrective_split_holds"
+    P_SLIDER, P_HOLD = 0.0, 0.7
+    HOLD_S = (1.0, 5.0)
+
+
 GraspScene.OPERATORS = {
     "demonstrator": GraspDemonstrator,
     "novice": GraspNovice,
@@ -635,6 +645,7 @@ FreeSpaceScene.OPERATORS = {
     "skilled": FreeSkilled,
     "corrective": FreeCorrective,
     "corrective_split": FreeCorrectiveSplit,
+    "corrective_split_holds": FreeCorrectiveHolds,
 }
 
 
@@ -642,7 +653,14 @@ class _PerScene(Operator):
     """Both scenes of this module share `OPERATORS`; pick the scene's own script at reset."""
 
     def reset(self, scene, seed: int) -> None:
-        self.impl = type(scene).OPERATORS[self.name]()
+        table = type(scene).OPERATORS
+        if self.name not in table:
+            from scenes import UnknownSceneError
+
+            raise UnknownSceneError(
+                f"task {scene.name} has no operator {self.name!r}; available: {', '.join(table)}"
+            )
+        self.impl = table[self.name]()
         self.impl.reset(scene, seed)
         self.privileged = self.impl.privileged
 
@@ -672,10 +690,16 @@ class CorrectiveSplit(_PerScene):
     privileged = True
 
 
+class CorrectiveSplitHolds(_PerScene):
+    name = "corrective_split_holds"  # free_space only (FreeCorrectiveHolds)
+    privileged = True
+
+
 OPERATORS = {
     "demonstrator": Demonstrator,
     "novice": Novice,
     "skilled": Skilled,
     "corrective": Corrective,
     "corrective_split": CorrectiveSplit,
+    "corrective_split_holds": CorrectiveSplitHolds,
 }

@@ -368,3 +368,39 @@ def test_visual_operators_lift_objects_under_plain_retargeting(kind):
         op = make_operator(kind, scene)
         lifts = [run_episode(scene, op, seed=s)["metrics"]["lift_height_m"] for s in range(3)]
         assert sum(h > 0.04 for h in lifts) >= 2, (obj, lifts)
+
+
+def test_the_holds_operator_mostly_holds_still_and_never_drives_the_grasp_slider():
+    """free_space's corrective_split_holds (the idle-drift study's demos): 70 % of its legs are
+    holds of 1-5 s at zero scripted intent, the rest joint-space moves; the default operator's
+    grasp-slider legs (the whole hand between open and closed) never come."""
+    scene = make_scene("free_space", 0)
+    kinds = {}
+    for kind in ("corrective_split", "corrective_split_holds"):
+        op = make_operator(kind, scene)
+        op.reset(scene, 4)
+        op = op.impl  # the free_space script behind the module's per-scene operator
+        holds, slider, moves = [], 0, 0
+        spec = scene.hand.spec
+        open_q, closed_q = np.asarray(spec.open_pose), np.asarray(spec.closed_pose)
+        for _ in range(400):
+            op.q_cmd = op.q_b  # the leg's end is where the next one starts
+            op._new_leg()
+            if np.array_equal(op.q_a, op.q_b):
+                holds.append(op.leg_T)
+                continue
+            # a grasp-slider leg ends on the open-closed line
+            u = np.clip((op.q_b - open_q) @ (closed_q - open_q) / np.sum((closed_q - open_q) ** 2), 0, 1)
+            on_line = np.allclose(
+                op.q_b, np.clip(open_q + u * (closed_q - open_q), spec.lower_array, spec.upper_array)
+            )
+            slider, moves = slider + on_line, moves + (not on_line)
+        kinds[kind] = (holds, slider, moves)
+    holds, slider, moves = kinds["corrective_split_holds"]
+    assert slider == 0 and 0.6 < len(holds) / 400 < 0.8
+    assert min(holds) >= 1.0 and max(holds) <= 5.0
+    base_holds, base_slider, _ = kinds["corrective_split"]
+    assert base_slider > 100 and len(base_holds) < 100 and max(base_holds) <= 1.5  # the default mix
+    grasp = make_scene("grasp", 0, object="foam_cup")
+    with pytest.raises(KeyError, match="task grasp has no operator 'corrective_split_holds'"):
+        make_operator("corrective_split_holds", grasp).reset(grasp, 0)
