@@ -256,7 +256,11 @@ class BottleHoldScene(HandObjectScene, Scene):
 class LoadForceClosure(ForceClosure):
     """Demonstrator's closure: the force target rises with the water it sees poured in."""
 
-    per_kg = 8.0  # N of peak contact force target per kg of bottle
+    # N of peak contact force target per kg of bottle. 8 N/kg held only once every seen slip raised
+    # the target (README, bottle section): with slip judged as the bottle sliding down through the
+    # grip, 5 of 6 demos at 8 N/kg slipped more than 5 mm at 250 g; at 16 N/kg 94 of the 100
+    # training demos hold, with a grip that grows over the pour (about 1.8 N empty to 5-7 N at 250 g)
+    per_kg = 16.0
 
     def update(self, scene, view, dt):
         kg = scene.obj.mass + 1e-3 * float(view.get("water_g", 0.0))
@@ -305,9 +309,15 @@ class BottleOperator(PhaseOperator):
             self.closure = BottleVisualClosure(self.synergy, self.p, self.dt)
 
     def _watch_slip(self, scene, view: dict, ph: Phase) -> None:
-        """Evaluation operators judge slip by eye: the bottle sliding down through the grip (wrist y);
-        the wrap drawing the soft bottle toward the palm does not look like slip to them."""
-        if self.privileged or not ph.name.startswith("carry") or ph.obj is None:
+        """Every operator, the demonstrator too, judges slip as the bottle sliding down through the
+        grip (wrist y); the wrap drawing the soft bottle toward the palm is not slip. A seen slip
+        raises the demonstrator's force target (the evaluation operators' closure) by 0.1.
+
+        The demonstrator once judged slip by the bottle's 3D drift in the hand: the draw-in after
+        the lift then read as slip again and again, its force target stood at 4.25-5 times the
+        load's by the end of every demo, and it squeezed at the servos' current limit through every
+        pour, so its demos held no load-dependent grip (README, bottle section, has the figures)."""
+        if not ph.name.startswith("carry") or ph.obj is None:
             super()._watch_slip(scene, view, ph)
             return
         rel = quat_to_mat(view["wrist_quat"]).T @ (np.asarray(view[f"{ph.obj}_pos"]) - view["wrist_pos"])
