@@ -324,3 +324,30 @@ def test_scene_registry_builds_both():
             op.reset(scene, 1)
             c = op.act(scene)
             assert c.q_cmd.shape == (scene.hand.spec.n_joints,)
+
+
+def _demo_grip(load_g: float, seed: int) -> dict:
+    """One demonstrator bottle demo: its force target's slip raises, and the hand's grip (N) at the
+    pour's start and at the end."""
+    scene = BottleHoldScene(load_g=load_g, duration_range=(3.0, 5.0), hold_after=1.5, time_limit=11.0)
+    scene.reset(seed)
+    op = make_operator("demonstrator", scene)
+    op.reset(scene, seed)
+    at_pour = None
+    while not scene.done:
+        cmd = op.act(scene)
+        scene.step(SceneCommand(q_ref=cmd.q_cmd, wrist_pos=cmd.wrist_pos, wrist_quat=cmd.wrist_quat))
+        if at_pour is None and scene.data.time >= scene.pour_start:
+            at_pour = scene.contact_force(BOTTLE)
+    return {"tighten": op.closure.tighten, "at_pour": at_pour, "end": scene.contact_force(BOTTLE)}
+
+
+def test_bottle_demonstrator_grip_follows_the_load_not_false_slips():
+    """The wrap drawing the bottle toward the palm is not slip: the demonstrator's force target is
+    not raised over and over (it once was, to 4.25-5x, squeezing at the current limit whatever the
+    load), so it holds the empty bottle lightly and grips the filled one harder."""
+    empty, full = _demo_grip(0.0, 2), _demo_grip(250.0, 2)
+    assert empty["tighten"] <= 0.5 and full["tighten"] <= 0.5
+    assert empty["end"] < 2.5  # a light grip on the empty bottle (was 4.2-4.8 N)
+    assert full["end"] > empty["end"] + 2.0  # and a firmer one once 250 g went in
+    assert full["end"] > full["at_pour"] + 2.0
