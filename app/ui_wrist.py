@@ -51,6 +51,10 @@ class WristFields:
         self.rpy = gui.add_vector3(
             "Wrist roll/pitch/yaw (deg)", tuple(np.round(quat_to_rpy_deg(quat), 1)), step=ANGLE_STEP_DEG
         )
+        # what `show` last wrote: a field holding anything else has a client's typing that `_typed`
+        # has not taken yet, and `show` must not overwrite it (viser sets the value before it runs
+        # the callback, and the UI's refresh thread calls `show` in between now and then)
+        self._shown = (self.pos.value, self.rpy.value)
         self.pos.on_update(self._typed)
         self.rpy.on_update(self._typed)
 
@@ -60,9 +64,13 @@ class WristFields:
     def _typed(self, event) -> None:
         if event.client_id is None:
             return  # `show` wrote it
-        self.on_move(event, self.pose())
+        pose = self.pose()
+        self._shown = (self.pos.value, self.rpy.value)  # taken: `show` may write again
+        self.on_move(event, pose)
 
     def show(self, pose) -> None:
+        if (self.pos.value, self.rpy.value) != self._shown:
+            return  # a client's typing on its way to `_typed`
         pos, quat = (np.asarray(v, dtype=np.float64) for v in pose)
         if np.max(np.abs(pos - np.asarray(self.pos.value))) > SHOW_TOL_M:
             self.pos.value = tuple(np.round(pos, 4))
@@ -70,6 +78,7 @@ class WristFields:
         diff = (rpy - np.asarray(self.rpy.value) + 180.0) % 360.0 - 180.0
         if np.max(np.abs(diff)) > SHOW_TOL_DEG:
             self.rpy.value = tuple(np.round(rpy, 1))
+        self._shown = (self.pos.value, self.rpy.value)
 
 
 __all__ = ["WristFields", "quat_to_rpy_deg", "rpy_deg_to_quat"]
