@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from orphans import alive, outlives_killed_parent
 
 from eval.engines import EngineError, LocalEngine, Task, import_ray, make_engine
 
@@ -276,15 +277,6 @@ def cluster(tmp_path_factory):
     shutil.rmtree(temp_dir, ignore_errors=True)
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")  # a zombie is gone for our purpose
-    return stat.exists() and stat.read_text().split(")")[-1].split()[0] != "Z"
-
-
 DRIVER = """
 import os, sys, time
 from eval.engines import RayEngine, Task
@@ -316,16 +308,10 @@ def test_a_killed_driver_leaves_no_work_on_the_cluster(cluster, tmp_path):
             ).read_text()
             time.sleep(0.2)
         worker = int(pidfile.read_text())
-        driver.kill()  # SIGKILL: the driver runs no cleanup at all
-        driver.wait()
-        deadline = time.monotonic() + 120
-        while _alive(worker) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        survived = _alive(worker)
-    finally:
+    except BaseException:
         driver.kill()
-    if survived:
-        os.kill(worker, signal.SIGKILL)
+        raise
+    survived = outlives_killed_parent(driver, worker, wait_s=120, poll_s=0.2)
     assert not survived, "the task of a killed driver went on running on the cluster"
 
 
@@ -365,4 +351,4 @@ def test_two_node_collect_survives_losing_a_node_mid_run(cluster):
     assert [read_episode(out / n).meta.seed for n in names] == list(range(40, 50))
     lost = in_flight[0].name.removesuffix(".partial")
     assert lost in names  # the demo cut off with node 2 was recorded again on the head (Ray's retry)
-    assert node2_workers and not [pid for pid in node2_workers if _alive(pid)]
+    assert node2_workers and not [pid for pid in node2_workers if alive(pid)]

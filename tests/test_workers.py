@@ -1,12 +1,12 @@
 """eval/workers.py: worker processes end with the command that started them."""
 
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from orphans import outlives_killed_parent
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,16 +29,6 @@ if __name__ == "__main__":
 """
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie (dead, not yet reaped by init) is gone for our purpose
-    stat = Path(f"/proc/{pid}/stat")
-    return stat.exists() and stat.read_text().split(")")[-1].split()[0] != "Z"
-
-
 def _orphan_after_parent_killed(tmp_path, guard: bool, wait_s: float) -> bool:
     pidfile = tmp_path / f"worker_{guard}.pid"
     script = PARENT.format(root=str(ROOT), guard=guard, pidfile=str(pidfile))
@@ -51,17 +41,10 @@ def _orphan_after_parent_killed(tmp_path, guard: bool, wait_s: float) -> bool:
             assert time.monotonic() < deadline, "the worker never started"
             time.sleep(0.1)
         worker = int(pidfile.read_text())
-        parent.kill()  # SIGKILL: the parent runs no cleanup at all
-        parent.wait()
-        deadline = time.monotonic() + wait_s
-        while _alive(worker) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        survived = _alive(worker)
-    finally:
+    except BaseException:
         parent.kill()
-    if survived:
-        os.kill(worker, 9)
-    return survived
+        raise
+    return outlives_killed_parent(parent, worker, wait_s, poll_s=0.1)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
