@@ -39,7 +39,6 @@ from scenes.scene_utils import (
     PlacedObject,
     add_object,
     quat_from_axis_angle,
-    quat_to_mat,
     yaw_quat,
 )
 
@@ -308,29 +307,17 @@ class BottleOperator(PhaseOperator):
         else:
             self.closure = BottleVisualClosure(self.synergy, self.p, self.dt)
 
-    def _watch_slip(self, scene, view: dict, ph: Phase) -> None:
+    slip_tighten = 0.1  # per seen slip: the demonstrator's force target, the others' closure
+
+    def slip_drift(self, rel: np.ndarray, ref: np.ndarray) -> float:
         """Every operator, the demonstrator too, judges slip as the bottle sliding down through the
-        grip (wrist y); the wrap drawing the soft bottle toward the palm is not slip. A seen slip
-        raises the demonstrator's force target (the evaluation operators' closure) by 0.1.
+        grip (wrist y); the wrap drawing the soft bottle toward the palm is not slip.
 
         The demonstrator once judged slip by the bottle's 3D drift in the hand: the draw-in after
         the lift then read as slip again and again, its force target stood at 4.25-5 times the
         load's by the end of every demo, and it squeezed at the servos' current limit through every
         pour, so its demos held no load-dependent grip (README, bottle section, has the figures)."""
-        if not ph.name.startswith("carry") or ph.obj is None:
-            super()._watch_slip(scene, view, ph)
-            return
-        rel = quat_to_mat(view["wrist_quat"]).T @ (np.asarray(view[f"{ph.obj}_pos"]) - view["wrist_pos"])
-        if self.hold_ref is None:
-            self.hold_ref = rel
-            return
-        if abs(rel[1] - self.hold_ref[1]) > self.SLIP_SEEN:
-            if self.slip_seen_at is None:
-                self.slip_seen_at = self.t
-            if self.t - self.slip_seen_at >= self.p["correct"]:
-                self.closure.tighten += 0.1
-                self.hold_ref = rel
-                self.slip_seen_at = None
+        return float(abs(rel[1] - ref[1]))
 
     def plan(self, scene: BottleHoldScene, view: dict):
         if self._planned:

@@ -446,6 +446,11 @@ class PhaseOperator(TaskOperator):
             return (self.phase_t >= 0.4 and self.closure.settled()) or self.phase_t >= t_end
         return self.phase_t >= t_end
 
+    def slip_drift(self, rel: np.ndarray, ref: np.ndarray) -> float:
+        """m: how far the object has moved in the wrist frame since `ref`, as this operator judges
+        slip (here: any direction)."""
+        return float(np.linalg.norm(rel - ref))
+
     def _watch_slip(self, scene: Scene, view: dict, ph: Phase) -> None:
         if not ph.name.startswith("carry") or ph.obj is None:
             self.hold_ref = None
@@ -454,7 +459,7 @@ class PhaseOperator(TaskOperator):
         if self.hold_ref is None:
             self.hold_ref = rel
             return
-        if np.linalg.norm(rel - self.hold_ref) > self.SLIP_SEEN:
+        if self.slip_drift(rel, self.hold_ref) > self.SLIP_SEEN:
             if self.slip_seen_at is None:
                 self.slip_seen_at = self.t
             if self.t - self.slip_seen_at >= self.p["correct"]:
