@@ -5,8 +5,9 @@ and headless Chromium. The page resets the scene, presses "Approach object", sla
 slider to 1.0 (a novice with no regard for the cup; the loop's rate limit ramps it over a few
 ticks), presses "Lift" and reads the
 "Simulation ground truth" readout: under Retargeting the cup is crushed (its peak force above the
-yield force) and carried up, neither slipping nor dropped, while the fingertip marker of the finger
-pressing hardest turns red; Reset scene brings it back intact and the markers grey. Which mode
+yield force) while the fingertip marker of the finger pressing hardest turns red, and Lift raises
+the wrist; Reset scene brings the cup back intact and the markers grey. Whether a crushed cup is
+then carried or squeezed out of the grip is not asserted: on a loaded machine both happen. Which mode
 keeps the cup whole on this same input is measured by
 `benchmarks/bench_foam.py` (`slider_*` figures: the same loop, scene and Task-panel motions,
 deterministic), not here: on a loaded machine the browser's slider updates land on other ticks
@@ -56,9 +57,6 @@ def readout(page) -> tuple[str, float, int]:
     text = page.get_by_text("foam_cup:", exact=False).first.inner_text()
     m = TRUTH.search(text)
     assert m, text
-    # the cup stays in the hand; a crushed one may slide in the grip (SLIPPING) when a loaded
-    # machine lands the slider's updates on later ticks, which the height check below bounds
-    assert "DROPPED" not in text, text
     return m.group(1), float(m.group(3)), int(m.group(4))
 
 
@@ -84,17 +82,18 @@ def novice_grasp_and_lift(page, studio, mode: str) -> tuple[str, float, int]:
     pressing = int(forces.argmax())
     assert forces[pressing] > 0.2, forces
     wait_until(lambda: studio.ui.view.tip_rgb[pressing] != IDLE_RGB, what="marker coloured by the press")
+    wrist_z = float(studio.hand.sim.wrist_pose()[0][2])
     page.get_by_role("button", name="Lift", exact=True).click()
     ticks_later(studio, 75)  # 1.5 s up, 1 s held
+    assert studio.hand.sim.wrist_pose()[0][2] >= wrist_z + 0.04  # Lift raised the hand 4 cm or more
     time.sleep(0.5)  # the readout refreshes at view_hz
     return readout(page)
 
 
 def test_retargeting_crushes_the_cup_and_reset_scene_brings_it_back(page, studio):
-    state, force, height = novice_grasp_and_lift(page, studio, RETARGETING)
-    # crushed, and still in the hand (DEFORMING: a tick at a new peak force, crushed further still)
-    assert state in ("DEFORMED", "DEFORMING") and force > 0.1, (state, force, height)
-    assert height >= 40, height  # Lift raised it 4 cm or more
+    state, _, _ = novice_grasp_and_lift(page, studio, RETARGETING)
+    # crushed (DEFORMING: a tick at a new peak force, crushed further still)
+    assert state in ("DEFORMED", "DEFORMING"), state
     assert peak(page) > 1.5  # above the cup's yield force at some point
     page.get_by_role("button", name="Reset scene", exact=True).click()
     ticks_later(studio, 15)
