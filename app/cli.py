@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "recover": ("app.recover_cmd", "recover or discard the takes a crash left unfinished in a folder"),
     "train": ("crp.train", "train a CRP model on recorded episodes"),
     "average": ("crp.average", "average the weights of saved epochs of one training run"),
+    "select": ("eval.grasp_select", "choose a teleop grasp checkpoint by closed-loop rollouts"),
     "eval": ("eval.runner", "reproduce the paper's experiments in sim and write a report"),
     "emulate": ("hands.emulators.cli", "run a LEAP (Dynamixel) or Dex3 (DDS) hardware emulator"),
     "keypoints": ("teleop.keypoint_client", "stream hand keypoints to the studio over WebSocket"),

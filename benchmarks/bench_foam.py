@@ -34,12 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
+from eval import grasp_checks
+
 ROOT = Path(__file__).resolve().parents[1]
 CKPT = ROOT / "crp" / "checkpoints"
 SEEDS = int(os.environ.get("BENCH_FOAM_SEEDS", "10"))
-CONTACT_N = 0.1  # N: first contact
-LEAD_WINDOW_S = 0.5
-IDLE_S = 10.0
 
 
 def _assist(mode: str, spec):
@@ -57,95 +56,28 @@ def _assist(mode: str, spec):
     return load_crp_assist(path, name, spec)
 
 
-def contact_lead(path: Path) -> float | None:
-    """Largest closure lead of q_ref over q_cmd in the window after first contact (None: no contact)."""
-    from crp.episode import read_episode
-    from scenes.grasp import digit_synergy
-
-    ep = read_episode(path)
-    forces = ep.sim.get("fingertip_forces")
-    from hands.spec import get_hand
-
-    syn = digit_synergy(get_hand(ep.meta.hand))
-    peak = np.asarray(forces).max(axis=1)
-    hit = np.flatnonzero(peak > CONTACT_N)
-    if hit.size == 0:
-        return None
-    t0 = int(hit[0])
-    t1 = min(len(peak), t0 + int(round(LEAD_WINDOW_S * ep.meta.control_hz)))
-    lead = [syn.closure_of(ep.q_ref[t]) - syn.closure_of(ep.action[t]) for t in range(t0, t1)]
-    return float(max(lead))
-
-
-def idle_drift(mode: str) -> tuple[float, float]:
-    """rad: the largest |q_ref - q_cmd| over IDLE_S s (its first 3 s) of a held command (module docstring)."""
-    from scenes import make_scene
-    from scenes.base import SceneCommand
-
-    scene = make_scene("grasp", seed=0, object="foam_cup")
-    assist = _assist(mode, scene.hand.spec)
-    if assist is not None:
-        assist.reset()
-    q_cmd = scene.hand.read().q.copy()
-    pos, quat = scene.hand.sim.wrist_target()
-    hz = scene.hand.spec.control_hz
-    gaps = []
-    for _ in range(int(IDLE_S * hz)):
-        state = scene.hand.read()
-        q_ref = q_cmd if assist is None else assist(state, q_cmd, wrist=scene.hand.wrist_pose())
-        sent = scene.step(
-            SceneCommand(q_ref=np.asarray(q_ref, dtype=np.float64), wrist_pos=pos, wrist_quat=quat)
-        )
-        gaps.append(float(np.max(np.abs(sent - q_cmd))))
-    return max(gaps), max(gaps[: int(3 * hz)])
-
-
-def _min_jerk_wrist(loop, start, goal, seconds: float):
-    """Wrist target from `start` to `goal` (pos, quat) in minimum-jerk steps, one per tick."""
-    from scenes.operators import min_jerk
-
-    p0 = np.asarray(start[0], dtype=np.float64)
-    n = max(1, int(round(seconds * loop.cfg.hz)))
-    for k in range(1, n + 1):
-        loop.set_wrist(min_jerk(p0, np.asarray(goal[0]), k / n), goal[1])
-        loop.step_once()
-    return (np.asarray(goal[0]), np.asarray(goal[1]))
-
-
-def slider_episode(mode: str, seed: int, trace: list | None = None) -> tuple[bool, bool]:
-    """(deformed, lifted) of one studio-path grasp of the foam cup (module docstring); `trace`,
-    when given, gets every tick's `app.loop.TickRecord`."""
-    from app.loop import ControlLoop, LoopConfig
-    from scenes import make_scene
+def _mode_name(mode: str) -> str:
     from teleop.assist import CRP_CURRENT, CRP_NO_CURRENT, RETARGETING
     from teleop.current_guard import CURRENT_GUARD
 
-    scene = make_scene("grasp", seed=seed, object="foam_cup")
-    loop = ControlLoop(scene.hand, LoopConfig(hz=30), scene=scene)
-    if trace is not None:
-        loop.sinks.append(trace.append)
-    name = {"retarget": RETARGETING, "crp_no_current": CRP_NO_CURRENT, "crp_current": CRP_CURRENT}.get(
-        mode, CURRENT_GUARD
-    )
-    if name in (CRP_NO_CURRENT, CRP_CURRENT):
-        loop.set_assist(name, _assist(mode, scene.hand.spec))
-    loop.set_mode(name)
-    aid = scene.grasp_aid()
-    loop.set_command(aid.open)  # Approach: the pre-shape on the way
-    pose = _min_jerk_wrist(loop, scene.hand.sim.wrist_target(), aid.above, 1.2)
-    pose = _min_jerk_wrist(loop, pose, aid.grasp, 1.0)
-    for _ in range(10):
-        loop.step_once()
-    for k in range(1, 61):
-        loop.set_command(aid.open + (k / 60) * (aid.closed - aid.open))
-        loop.step_once()
-    for _ in range(30):
-        loop.step_once()
-    _min_jerk_wrist(loop, pose, (pose[0] + [0.0, 0.0, aid.lift_m], pose[1]), 1.5)
-    for _ in range(30):
-        loop.step_once()
-    truth = scene.ground_truth()["foam_cup"]
-    return bool(truth["deformed"]), truth["lift_mm"] >= 40.0 and truth["force_n"] > 0.1
+    names = {"retarget": RETARGETING, "crp_no_current": CRP_NO_CURRENT, "crp_current": CRP_CURRENT}
+    return names.get(mode, CURRENT_GUARD)
+
+
+def idle_drift(mode: str) -> tuple[float, float]:
+    """rad: eval.grasp_checks.idle_drift under the mode's shipped assist (module docstring)."""
+    from hands.spec import get_hand
+
+    return grasp_checks.idle_drift(_assist(mode, get_hand("leap")))
+
+
+def slider_episode(mode: str, seed: int, trace: list | None = None) -> tuple[bool, bool]:
+    """(deformed, lifted) of one studio-path grasp of the foam cup under the mode's shipped assist."""
+    from hands.spec import get_hand
+
+    name = _mode_name(mode)
+    assist = _assist(mode, get_hand("leap")) if mode.startswith("crp") else None
+    return grasp_checks.slider_episode(name, seed, assist=assist, trace=trace)
 
 
 def run() -> dict:
@@ -173,7 +105,7 @@ def run() -> dict:
                     deformed += bool(res["metrics"]["deformed"])
                     lifted += bool(res["metrics"]["success"])
                     if mode == "crp_current":
-                        lead = contact_lead(Path(res["path"]))
+                        lead = grasp_checks.contact_lead(Path(res["path"]))
                         if lead is not None:
                             leads.append(lead)
             out[f"foam_cup_deformed_{mode}"] = deformed / SEEDS
