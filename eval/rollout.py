@@ -113,7 +113,10 @@ def run_episode(
             if assist is not None:
                 state = measured.state if measured is not None else scene.hand.read()
             cmd = operator.act(scene)
-            q_ref = cmd.q_cmd if assist is None else assist(state, cmd.q_cmd, wrist=scene.hand.wrist_pose())
+            if assist is not None:
+                q_ref = assist(state, cmd.q_cmd, wrist=scene.hand.wrist_pose())
+            else:  # a demonstrator may execute a perturbed command and keep q_cmd as the label
+                q_ref = cmd.q_cmd if cmd.q_exec is None else cmd.q_exec
             q_sent = scene.step(
                 SceneCommand(
                     q_ref=np.asarray(q_ref, dtype=np.float64),

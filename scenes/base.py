@@ -50,12 +50,16 @@ class OperatorCommand:
 
     intent: (n,) rad, the operator's own uncorrected command where a demonstrator records one apart
     from q_cmd (scenes.corrective, recipe "split"); None: the intent is q_cmd itself.
+    q_exec: (n,) rad, what an unassisted rollout sends the hand instead of q_cmd, where a demonstrator
+    perturbs its own execution and keeps q_cmd as the label (scenes.corrective, recipe "push");
+    None: q_cmd is sent. An assist, when one runs, maps q_cmd and q_exec is not used.
     """
 
     q_cmd: np.ndarray
     wrist_pos: np.ndarray
     wrist_quat: np.ndarray
     intent: np.ndarray | None = None
+    q_exec: np.ndarray | None = None
 
 
 class Scene(abc.ABC):

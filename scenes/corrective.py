@@ -21,6 +21,10 @@ of such operators, drawn per episode from ranges wider than the evaluation novic
   never closing further than the intent and never leading the measured closure by more than
   `LEAD_MAX` (anti-windup near the torque limit). A model trained with v from `intent` then learns
   "keep closing in contact" -> "hold at the force the object needs".
+- recipe "push" (split plus disturbance injection, `PushDisturbance`): the split recipe's person and
+  labels, but in contact the executed closure is now and then pushed past the label (rise, hold,
+  ease; the label holds meanwhile), so the demos also hold over-pressed states, their current, and
+  the reference the hold needs: what a model meets when it runs ahead of the operator at contact.
 
 Neither recipe gives a model privileged data: the model sees q, current and the intent velocity.
 """
@@ -64,6 +68,14 @@ GAP_CAP = 0.05  # m, gaps beyond this all look "far"
 MIN_RATE = 0.25  # closure units per s: nobody closes slower than this
 CLOSE_PATIENCE = 4.5  # s: how long they keep closing before they lift whatever they have
 TOUCH_GAP = 0.0008  # m: a gap this small is seen as touching
+
+# recipe "push" (PushDisturbance): how often, how far and how long the executed closure is pushed in
+PUSH_P_EPISODE = 0.8  # share of episodes with pushes
+PUSH_RATE = 0.8  # pushes per s of contact (a Poisson start, one push at a time)
+PUSH_AMP = (0.03, 0.25)  # closure units past the corrected command
+PUSH_RISE = (0.1, 0.3)  # s
+PUSH_HOLD = (0.1, 0.5)  # s
+PUSH_EASE = (0.1, 0.4)  # s
 
 
 def draw_extras(rng: np.random.Generator) -> dict[str, float]:
@@ -234,10 +246,51 @@ class ForceLimiter:
         return self.r.copy()
 
 
-def corrective_command(q_cmd: np.ndarray, intent: np.ndarray, wrist_pos, wrist_quat) -> OperatorCommand:
+class PushDisturbance:
+    """Recipe "push" (DART-style disturbance injection, Laskey et al. 2017): while a digit group
+    touches the object, now and then the executed closure is pushed past the corrected command by a
+    drawn amount (a novice squeezing before the correction catches up: rise, hold, ease), while the
+    recorded label stays the corrector's command. The demos then hold states the hand is pressed
+    harder than it should be, whose current shows it, labelled with where the reference belongs;
+    and the executed command is no longer the label, so rebuilding the last command from q and the
+    current and adding the intent (issue 13, cause 1) no longer reproduces the label."""
+
+    def __init__(self, rng: np.random.Generator | None, dt: float):
+        """rng None: never pushes (the other recipes)."""
+        self.rng, self.dt = rng, dt
+        self.active = rng is not None and rng.uniform() < PUSH_P_EPISODE
+        self.t = -1.0  # s into the current push; < 0: none
+        self.shape = (0.0, 0.0, 0.0, 0.0)  # amplitude, rise, hold, ease
+
+    def update(self, touching: bool) -> float:
+        """Closure units to add to the executed command this tick."""
+        if not self.active:
+            return 0.0
+        if self.t < 0.0:
+            if not touching or self.rng.uniform() >= self.dt * PUSH_RATE:
+                return 0.0
+            ranges = (PUSH_AMP, PUSH_RISE, PUSH_HOLD, PUSH_EASE)
+            self.shape = tuple(float(self.rng.uniform(*r)) for r in ranges)
+            self.t = 0.0
+        amp, rise, hold, ease = self.shape
+        self.t += self.dt
+        if self.t < rise:
+            return amp * self.t / rise
+        if self.t < rise + hold:
+            return amp
+        if self.t < rise + hold + ease:
+            return amp * (1.0 - (self.t - rise - hold) / ease)
+        self.t = -1.0
+        return 0.0
+
+
+def corrective_command(
+    q_cmd: np.ndarray, intent: np.ndarray, wrist_pos, wrist_quat, q_exec: np.ndarray | None = None
+) -> OperatorCommand:
     return OperatorCommand(
         q_cmd=np.asarray(q_cmd, dtype=np.float64).copy(),
         wrist_pos=np.asarray(wrist_pos, dtype=np.float64).copy(),
         wrist_quat=np.asarray(wrist_quat, dtype=np.float64).copy(),
         intent=np.asarray(intent, dtype=np.float64).copy(),
+        q_exec=None if q_exec is None else np.asarray(q_exec, dtype=np.float64).copy(),
     )

@@ -437,6 +437,7 @@ class GraspCorrective(GraspOperator):
     style = corrective.STYLE
     slip_tighten = 0.1
     split = False
+    pushes = False  # recipe "push" (corrective.PushDisturbance): split, with pushed execution
 
     def shift(self, scene) -> tuple[float, float, float]:
         return CUP_SHIFT if scene.object_name == "foam_cup" else DEMO_SHIFT.get(scene.object_name, NO_SHIFT)
@@ -455,6 +456,11 @@ class GraspCorrective(GraspOperator):
         self.limiter: corrective.ForceLimiter | None = None
         self.intent = self.q_cmd.copy()
         self._slips_seen = 0
+        self._r = None  # the limiter's corrected closure (2,) of this tick, split recipe
+        # recipe "push": its own stream, spawned (which draws nothing from the episode's), so until
+        # its first push an episode is the split recipe's for the same seed
+        rng = self.rng.spawn(1)[0] if self.pushes else None
+        self.push = corrective.PushDisturbance(rng, self.dt)
 
     def act(self, scene):
         obs = scene.observation()
@@ -466,8 +472,15 @@ class GraspCorrective(GraspOperator):
         spec = scene.hand.spec
         noise = self.noise()
         self.intent = spec.clip(np.asarray(q_intent, dtype=np.float64) + noise)
-        q_exec = self._correct(scene, q_intent) if self.split else q_intent
-        self.q_cmd = spec.clip(np.asarray(q_exec, dtype=np.float64) + noise)
+        push = 0.0
+        if self.push.active:  # decided on last tick's contact, before this tick's correction
+            touching = self.limiter is not None and self._r is not None and bool(self.limiter.touched.any())
+            push = self.push.update(touching)
+        q_label = self._correct(scene, q_intent, frozen=push > 0.0) if self.split else q_intent
+        self.q_cmd = spec.clip(np.asarray(q_label, dtype=np.float64) + noise)
+        q_exec = None
+        if push > 0.0:
+            q_exec = spec.clip(np.asarray(self.synergy(spec, self._r + push), dtype=np.float64) + noise)
         a = self.smoothing
         self.wrist_pos = (1 - a) * self.wrist_pos + a * np.asarray(pos, dtype=np.float64)
         quat = np.asarray(quat, dtype=np.float64)
@@ -476,7 +489,7 @@ class GraspCorrective(GraspOperator):
         blended = (1 - a) * self.wrist_quat + a * quat
         self.wrist_quat = blended / np.linalg.norm(blended)
         self.t += self.dt
-        return corrective.corrective_command(self.q_cmd, self.intent, self.wrist_pos, self.wrist_quat)
+        return corrective.corrective_command(self.q_cmd, self.intent, self.wrist_pos, self.wrist_quat, q_exec)
 
     def _grip_holds(self) -> bool:
         return self.closure.settled()
@@ -487,19 +500,26 @@ class GraspCorrective(GraspOperator):
             return (self.phase_t >= 0.4 and self._grip_holds()) or self.phase_t >= corrective.CLOSE_PATIENCE
         return super()._phase_over()
 
-    def _correct(self, scene, q_intent: np.ndarray) -> np.ndarray:
-        """Split recipe: the privileged force limiter between the intent and the hand."""
+    def _correct(self, scene, q_intent: np.ndarray, frozen: bool = False) -> np.ndarray:
+        """Split recipe: the privileged force limiter between the intent and the hand.
+        frozen: a push is being executed (recipe "push"): the corrected closure stays where it was
+        (never beyond the intent), the limiter not seeing the push's extra force, so the label
+        stays the reference the hold needs."""
         ph = self.phase
         grasping = ph is not None and ph.hand in ("close", "hold")
         if not grasping:
-            self.limiter = None
+            self.limiter = self._r = None
             return q_intent
         if self.limiter is None:
             self.limiter = corrective.ForceLimiter(self.p, grip_target(scene.obj), self.dt)
+        syn = self.synergy
+        if frozen and self._r is not None:
+            self._r = np.maximum(np.minimum(self._r, np.broadcast_to(self.closure.s, (2,))), 0.0)
+            self.limiter.r = self._r.copy()
+            return syn(scene.hand.spec, self._r)
         if self.slips > self._slips_seen:  # a seen slip: the corrector raises its force target too
             self.limiter.tighten += 0.25 * (self.slips - self._slips_seen)
             self._slips_seen = self.slips
-        syn = self.synergy
         q_meas = scene.hand.read().q
         s_meas = np.array(
             [
@@ -507,7 +527,7 @@ class GraspCorrective(GraspOperator):
                 float((q_meas - syn.pre) @ syn.d_thumb / (syn.d_thumb @ syn.d_thumb)),
             ]
         )
-        r = self.limiter.update(scene, scene.object_name, self.closure.s, s_meas)
+        r = self._r = self.limiter.update(scene, scene.object_name, self.closure.s, s_meas)
         return syn(scene.hand.spec, r)
 
 
@@ -521,6 +541,15 @@ class GraspCorrectiveSplit(GraspCorrective):
 
     def _grip_holds(self) -> bool:  # they lift once the grip holds, not once their own hand stopped
         return self.limiter is not None and self.limiter.settled() and self.closure.settled()
+
+
+class GraspCorrectivePush(GraspCorrectiveSplit):
+    """Recipe "push": the split recipe's labels, executed with now and then a push past them in
+    contact (corrective.PushDisturbance), so the demos hold over-pressed states and their correction."""
+
+    name = "corrective_push"
+    draws_as = "corrective_split"  # a seed's person is the split recipe's; only the pushes differ
+    pushes = True
 
 
 class FreeSpaceScene(HandObjectScene, Scene):
@@ -638,6 +667,7 @@ GraspScene.OPERATORS = {
     "skilled": GraspSkilled,
     "corrective": GraspCorrective,
     "corrective_split": GraspCorrectiveSplit,
+    "corrective_push": GraspCorrectivePush,
 }
 FreeSpaceScene.OPERATORS = {
     "demonstrator": FreeDemonstrator,
@@ -646,6 +676,7 @@ FreeSpaceScene.OPERATORS = {
     "corrective": FreeCorrective,
     "corrective_split": FreeCorrectiveSplit,
     "corrective_split_holds": FreeCorrectiveHolds,
+    "corrective_push": FreeCorrectiveSplit,  # nothing to push in free space: the split recipe's motions
 }
 
 
@@ -690,6 +721,11 @@ class CorrectiveSplit(_PerScene):
     privileged = True
 
 
+class CorrectivePush(_PerScene):
+    name = "corrective_push"
+    privileged = True
+
+
 class CorrectiveSplitHolds(_PerScene):
     name = "corrective_split_holds"  # free_space only (FreeCorrectiveHolds)
     privileged = True
@@ -702,4 +738,5 @@ OPERATORS = {
     "corrective": Corrective,
     "corrective_split": CorrectiveSplit,
     "corrective_split_holds": CorrectiveSplitHolds,
+    "corrective_push": CorrectivePush,
 }

@@ -297,10 +297,11 @@ class TaskOperator(Operator):
     smoothing = 0.35  # EMA weight of the new wrist target per tick
     style: Style | None = None  # the kind's parameter ranges; None: STYLES[name]
     privileged_kind = False  # besides the demonstrator, a kind that reads privileged sim data
+    draws_as: str | None = None  # a variant drawn as this kind: the same person for the same seed
 
     def reset(self, scene: Scene, seed: int) -> None:
         self.privileged = self.name == "demonstrator" or self.privileged_kind
-        self.rng = np.random.default_rng([seed, 7919, len(self.name)])
+        self.rng = np.random.default_rng([seed, 7919, len(self.draws_as or self.name)])
         self.p = (self.style or STYLES[self.name]).draw(self.rng)
         spec = scene.hand.spec
         self.dt = 1.0 / spec.control_hz
