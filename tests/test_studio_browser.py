@@ -160,10 +160,16 @@ def page(browser, studio):
 
 
 def take_control(page, studio):
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    have = page.get_by_text("You have control.")
     btn = page.get_by_role("button", name="Take control", exact=True)
-    if btn.count() and btn.first.is_visible():
-        btn.first.click()
-    wait_until(lambda: page.get_by_text("You have control.").count() > 0, what="control")
+    if not have.count() and btn.count() and btn.first.is_visible():
+        try:
+            btn.first.click(timeout=5000)
+        except PlaywrightTimeout:
+            pass  # the button went between the look and the click: control came by a hand-over
+    wait_until(lambda: have.count() > 0, what="control")
 
 
 def row(page, label: str):
