@@ -245,6 +245,14 @@ class ForceLimiter:
         self.touched &= ~((forces < 0.02) & (self.r < u - 0.2))
         return self.r.copy()
 
+    def hold(self, u: np.ndarray) -> np.ndarray:
+        """A push is being executed (recipe "push"): keep the corrected closure where it was, never
+        beyond the intent, without reading the push's extra force, so the label stays the
+        reference the hold needs."""
+        u = np.broadcast_to(np.asarray(u, dtype=np.float64), (2,))
+        self.r = np.maximum(np.minimum(self.r, u), 0.0)
+        return self.r.copy()
+
 
 class PushDisturbance:
     """Recipe "push" (DART-style disturbance injection, Laskey et al. 2017): while a digit group

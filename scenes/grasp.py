@@ -456,7 +456,6 @@ class GraspCorrective(GraspOperator):
         self.limiter: corrective.ForceLimiter | None = None
         self.intent = self.q_cmd.copy()
         self._slips_seen = 0
-        self._r = None  # the limiter's corrected closure (2,) of this tick, split recipe
         # recipe "push": its own stream, spawned (which draws nothing from the episode's), so until
         # its first push an episode is the split recipe's for the same seed
         rng = self.rng.spawn(1)[0] if self.pushes else None
@@ -474,13 +473,13 @@ class GraspCorrective(GraspOperator):
         self.intent = spec.clip(np.asarray(q_intent, dtype=np.float64) + noise)
         push = 0.0
         if self.push.active:  # decided on last tick's contact, before this tick's correction
-            touching = self.limiter is not None and self._r is not None and bool(self.limiter.touched.any())
-            push = self.push.update(touching)
+            push = self.push.update(self.limiter is not None and bool(self.limiter.touched.any()))
         q_label = self._correct(scene, q_intent, frozen=push > 0.0) if self.split else q_intent
         self.q_cmd = spec.clip(np.asarray(q_label, dtype=np.float64) + noise)
         q_exec = None
-        if push > 0.0:
-            q_exec = spec.clip(np.asarray(self.synergy(spec, self._r + push), dtype=np.float64) + noise)
+        if push > 0.0 and self.limiter is not None:  # no push once the grasp is over
+            pushed = self.synergy(spec, self.limiter.r + push)
+            q_exec = spec.clip(np.asarray(pushed, dtype=np.float64) + noise)
         a = self.smoothing
         self.wrist_pos = (1 - a) * self.wrist_pos + a * np.asarray(pos, dtype=np.float64)
         quat = np.asarray(quat, dtype=np.float64)
@@ -502,21 +501,17 @@ class GraspCorrective(GraspOperator):
 
     def _correct(self, scene, q_intent: np.ndarray, frozen: bool = False) -> np.ndarray:
         """Split recipe: the privileged force limiter between the intent and the hand.
-        frozen: a push is being executed (recipe "push"): the corrected closure stays where it was
-        (never beyond the intent), the limiter not seeing the push's extra force, so the label
-        stays the reference the hold needs."""
+        frozen: a push is being executed (recipe "push", corrective.ForceLimiter.hold)."""
         ph = self.phase
         grasping = ph is not None and ph.hand in ("close", "hold")
         if not grasping:
-            self.limiter = self._r = None
+            self.limiter = None
             return q_intent
         if self.limiter is None:
             self.limiter = corrective.ForceLimiter(self.p, grip_target(scene.obj), self.dt)
         syn = self.synergy
-        if frozen and self._r is not None:
-            self._r = np.maximum(np.minimum(self._r, np.broadcast_to(self.closure.s, (2,))), 0.0)
-            self.limiter.r = self._r.copy()
-            return syn(scene.hand.spec, self._r)
+        if frozen:
+            return syn(scene.hand.spec, self.limiter.hold(self.closure.s))
         if self.slips > self._slips_seen:  # a seen slip: the corrector raises its force target too
             self.limiter.tighten += 0.25 * (self.slips - self._slips_seen)
             self._slips_seen = self.slips
@@ -527,7 +522,7 @@ class GraspCorrective(GraspOperator):
                 float((q_meas - syn.pre) @ syn.d_thumb / (syn.d_thumb @ syn.d_thumb)),
             ]
         )
-        r = self._r = self.limiter.update(scene, scene.object_name, self.closure.s, s_meas)
+        r = self.limiter.update(scene, scene.object_name, self.closure.s, s_meas)
         return syn(scene.hand.spec, r)
 
 
