@@ -21,6 +21,7 @@ to `<out>.selection.json`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import sys
@@ -97,14 +98,16 @@ def load_candidate(path: Path, spec=None):
     return CRPAssist(policy, name=mode, checkpoint=str(path)), mode
 
 
-def assess(path: Path, seeds: list[int], other_seeds: list[int], objects: list[str]) -> dict:
-    """One candidate's closed-loop figures (module docstring)."""
+def assess(
+    path: Path, assist, mode: str, seeds: list[int], other_seeds: list[int], objects: list[str]
+) -> dict:
+    """One candidate's closed-loop figures (module docstring); `assist, mode` from `load_candidate`.
+    Only the foam-cup episodes are recorded (the lead at contact is read from the recording)."""
     from crp.recorder import Recorder
     from eval import grasp_checks
     from eval.rollout import run_episode
     from scenes import make_operator, make_scene
 
-    assist, mode = load_candidate(path)
     row: dict = {"checkpoint": str(path), "mode": mode}
     row["drift_rad"], row["drift_3s_rad"] = grasp_checks.idle_drift(assist)
     held = episodes = 0
@@ -117,17 +120,17 @@ def assess(path: Path, seeds: list[int], other_seeds: list[int], objects: list[s
             scene = make_scene("grasp", object=obj)
             operator = make_operator(op, scene)
             n_held = n_deformed = 0
-            with Recorder(Path(tmp) / f"{obj}_{op}") as rec:
+            with Recorder(Path(tmp) / f"{obj}_{op}") if obj == FOAM else contextlib.nullcontext() as rec:
                 for seed in obj_seeds:
                     res = run_episode(
                         scene,
                         operator,
                         assist,
-                        recorder=rec if obj == FOAM else None,
+                        recorder=rec,
                         seed=seed,
                         name=f"s{seed}",
                     )
-                    if obj == FOAM:
+                    if rec is not None:
                         rec.wait()
                         lead = grasp_checks.contact_lead(Path(res["path"]))
                         if lead is not None:
@@ -164,15 +167,15 @@ def select(paths, out: Path, seeds: int, other_seeds: int, drift_max: float, log
 
     val = validation_seeds(max(seeds, other_seeds))
     objects = [o for o in OBJECTS if o != FOAM]
-    modes = {str(p): load_candidate(Path(p))[1] for p in paths}  # refuse a mix before any rollout
-    if len(set(modes.values())) > 1:
-        listing = ", ".join(f"{p}: {m}" for p, m in modes.items())
+    loaded = [(Path(p), *load_candidate(Path(p))) for p in paths]  # refuse a mix before any rollout
+    if len({mode for _, _, mode in loaded}) > 1:
+        listing = ", ".join(f"{p}: {m}" for p, _, m in loaded)
         raise GraspSelectError(
             f"the candidates are for different modes ({listing}); compare checkpoints of one mode"
         )
     rows = []
-    for path in paths:
-        row = assess(Path(path), val[:seeds], val[:other_seeds], objects)
+    for path, assist, mode in loaded:
+        row = assess(path, assist, mode, val[:seeds], val[:other_seeds], objects)
         log(
             f"{path}: held {row['held']}/{row['episodes']}, drift {row['drift_rad']:.3f} rad, "
             f"lead {row['lead_closure'] if row['lead_closure'] is None else round(row['lead_closure'], 3)}, "
