@@ -1,17 +1,26 @@
 """Episodes -> the paper's training samples (appendix "Data Preprocessing").
 
 Per episode of T frames, n hand joints:
-- intent velocity v_t = q_cmd[t] - q_cmd[t-1], v_0 = 0 (the model never sees q_cmd itself);
+- intent velocity v_t = q_cmd[t] - q_cmd[t-1], v_0 = 0 (the paper's layouts never see q_cmd itself;
+  the `_cmd` layouts also see the command's position, see below);
 - observation frames from `observation_frame(layout, ...)`, the one function the
   runtime policy also calls; layouts (feature order within a frame):
     teleop             [v_intent (n), q (n), I (n)]
     teleop_no_current  [v_intent (n), q (n)]
     teleop_wrist       [v_intent (n), q (n), wrist_pos (3), wrist_rot6d (6), I (n)]
     teleop_wrist_no_current [v_intent (n), q (n), wrist_pos (3), wrist_rot6d (6)]
+    teleop_wrist_cmd   [v_intent (n), q_intent (n), q (n), wrist_pos (3), wrist_rot6d (6), I (n)]
+    teleop_wrist_cmd_no_current [v_intent (n), q_intent (n), q (n), wrist_pos (3), wrist_rot6d (6)]
     policy             [q (n), wrist_pos (3), wrist_rot6d (6), I (n), goal (9)]
     policy_no_current  [q (n), wrist_pos (3), wrist_rot6d (6), goal (9)]
   (policy and teleop_wrist q_robot = hand q + wrist pose, the paper's hand + arm state; 6D rotation =
   first two columns of the rotation matrix);
+- the `_cmd` layouts (not the paper's; issue "The foam cup survives") add the operator's command
+  itself, q_intent, from the same stream as v: a model that only sees v must add up the intent to
+  follow a slow command, and a model taught to hold still at zero intent then stops following slow
+  intent too (measured: README, "Known problem"). With the position, "follow the command in free
+  space" and "hold at zero intent" need no integration, and the label's departure from the command
+  in contact (the correction) is a function of q, I and the command;
 - intent velocity source (`intent_from`): "command" (the paper's: from /action, the executed
   operator command that is also the label) or "intent" (from /intent, the operator's own command
   before a demonstrator's correction, scenes.corrective recipe "split"; the label stays /action);
@@ -81,6 +90,7 @@ class Layout:
     current: bool  # raw motor current
     policy: bool  # wrist pose in q_robot, goal pose in obs, wrist target in the action
     wrist: bool = False  # teleop: the wrist pose in q_robot (the paper's hand + arm state)
+    command: bool = False  # teleop: the operator's command position q_intent as well as its velocity
 
     @property
     def observes_wrist(self) -> bool:
@@ -90,6 +100,7 @@ class Layout:
         n = n_joints
         return (
             (n if self.intent else 0)
+            + (n if self.command else 0)
             + n
             + (POSE_DIM if self.observes_wrist else 0)
             + (POSE_DIM if self.policy else 0)
@@ -116,6 +127,12 @@ LAYOUTS: dict[str, Layout] = {
     "teleop_wrist": Layout("teleop_wrist", intent=True, current=True, policy=False, wrist=True),
     "teleop_wrist_no_current": Layout(
         "teleop_wrist_no_current", intent=True, current=False, policy=False, wrist=True
+    ),
+    "teleop_wrist_cmd": Layout(
+        "teleop_wrist_cmd", intent=True, current=True, policy=False, wrist=True, command=True
+    ),
+    "teleop_wrist_cmd_no_current": Layout(
+        "teleop_wrist_cmd_no_current", intent=True, current=False, policy=False, wrist=True, command=True
     ),
     "policy": Layout("policy", intent=False, current=True, policy=True),
     "policy_no_current": Layout("policy_no_current", intent=False, current=False, policy=True),
@@ -169,13 +186,15 @@ def observation_frame(
     q: np.ndarray,
     current: np.ndarray | None = None,
     v_intent: np.ndarray | None = None,
+    q_intent: np.ndarray | None = None,
     wrist_pos: np.ndarray | None = None,
     wrist_quat: np.ndarray | None = None,
     goal: np.ndarray | None = None,
 ) -> np.ndarray:
     """Un-normalized observation features for one frame (n,) -> (D,), or a stack (..., n) -> (..., D).
 
-    q (rad), current (raw unit), v_intent (rad per tick), wrist_pos (m), wrist_quat (wxyz),
+    q (rad), current (raw unit), v_intent (rad per tick), q_intent (rad, the command whose change
+    v_intent is), wrist_pos (m), wrist_quat (wxyz),
     goal (9,). Inputs a layout does not use are ignored, so a caller may always pass everything.
     """
     lay = get_layout(layout)
@@ -184,6 +203,8 @@ def observation_frame(
     parts = []
     if lay.intent:
         parts.append(_need("v_intent", v_intent, lay, n))
+    if lay.command:
+        parts.append(_need("q_intent", q_intent, lay, n))
     parts.append(q)
     if lay.observes_wrist:
         parts.append(_need("wrist_pos", wrist_pos, lay, 3))
@@ -439,11 +460,13 @@ def episode_arrays(
         )
     if lay.policy and ep.goal is None:
         raise MissingKeyError(f"{ep.path}: layout {lay.name} needs dataset 'observations/goal'")
+    cmd = episode_intent(ep, intent_from) if lay.intent else None
     obs = observation_frame(
         lay,
         q=ep.qpos,
         current=ep.current,
-        v_intent=intent_velocity(episode_intent(ep, intent_from)) if lay.intent else None,
+        v_intent=intent_velocity(cmd) if lay.intent else None,
+        q_intent=cmd,
         wrist_pos=ep.wrist_pos,
         wrist_quat=ep.wrist_quat,
         goal=ep.goal,

@@ -217,6 +217,7 @@ class CRPPolicy:
         if lay.intent:
             cmd = check(q_cmd, n, "q_cmd")
             kw["v_intent"] = np.zeros(n) if self._prev_cmd is None else cmd - self._prev_cmd
+            kw["q_intent"] = cmd
             self._prev_cmd = cmd
         if lay.observes_wrist:
             if wrist is None or len(wrist) != 2:

@@ -88,7 +88,7 @@ class Config:
     skip_invalid: bool = False
     """leave out episode files that fail validation (saying how many) instead of refusing to train"""
     layout: str = "teleop"
-    """observation layout (crp.data.LAYOUTS): teleop, teleop_no_current, policy, policy_no_current"""
+    """observation layout (crp.data.LAYOUTS): teleop, teleop_wrist, teleop_wrist_cmd, policy (+_no_current)"""
     out: Path = Path("runs/crp")
     """run folder for checkpoints and metrics.jsonl"""
     preset: Literal["paper", "quick"] = "quick"

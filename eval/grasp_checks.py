@@ -8,6 +8,10 @@ ranks teleop checkpoints by (issue "The foam cup survives").
 - `contact_lead`:   of a recorded grasp, the largest lead of the reference sent over the operator's
                     command, in grasp-closure units, in the LEAD_WINDOW_S after the first hand-object
                     contact (> CONTACT_N); <= 0.02 means the model never closes ahead of the operator.
+- `free_follow`:    the studio's control loop in free space (no object), the grasp slider dragged to
+                    FOLLOW_TO over 3 s and let go for 3 s: the grasp closure the hand ends at. A
+                    model that follows the operator ends near FOLLOW_TO (the issue's drift test's
+                    other half: holding still at zero intent must not stop it following slow intent).
 - `slider_episode`: the studio's path on the foam cup: the control loop on the grasp scene, the Task
                     panel's Approach, the grasp slider pushed from 0 to 1.0 over 2 s (one step per
                     tick, no regard for the cup), Lift; (deformed, lifted).
@@ -26,6 +30,8 @@ CONTACT_N = 0.1  # N: first contact
 LEAD_WINDOW_S = 0.5
 IDLE_S = 10.0
 LIFTED_MM = 40.0  # the slider path's cup counts as carried 4 cm up and still touched
+FOLLOW_TO = 0.7  # grasp closure the free-space drag goes to
+FOLLOW_TOL = 0.15  # closure units: how far from FOLLOW_TO a following hand may end
 
 
 def contact_lead(path: Path) -> float | None:
@@ -70,6 +76,44 @@ def idle_drift(assist, seconds: float = IDLE_S, obj: str = "foam_cup") -> tuple[
         )
         gaps.append(float(np.max(np.abs(sent - q_cmd))))
     return max(gaps), max(gaps[: int(3 * hz)])
+
+
+def free_follow(mode: str, assist=None, on_arm: bool = True, to: float = FOLLOW_TO) -> float:
+    """Grasp closure the hand ends at after the free-space drag (module docstring).
+
+    mode: a `teleop.assist` mode name (a CRP mode needs `assist`); on_arm: the hand in the
+    free-space scene, on its arm at the wrist pose of its demos (wrist layouts need it), else a bare
+    simulated hand. Raises AssertionError if the loop holds the command (a safety stop)."""
+    from app.loop import ControlLoop, LoopConfig
+    from hands.sim import SimHand
+    from hands.spec import get_hand
+    from scenes import make_scene
+    from teleop.assist import MODE_USES_CURRENT
+
+    spec = get_hand("leap")
+    scene = make_scene("free_space", seed=0) if on_arm else None
+    hand = scene.hand if on_arm else SimHand(spec)
+    if not on_arm:
+        hand.reset(seed=0)
+    loop = ControlLoop(hand, LoopConfig(hz=30), scene=scene)
+    if mode in MODE_USES_CURRENT:
+        if assist is None:
+            raise ValueError(f"free_follow: mode {mode!r} needs its assist (a loaded checkpoint)")
+        loop.set_assist(mode, assist)
+    loop.set_mode(mode)
+    lo, hi = np.asarray(spec.open_pose), np.asarray(spec.closed_pose)
+    for k in range(180):  # 3 s ramp, 3 s hold at 30 Hz
+        loop.set_command(lo + to * min(1.0, (k + 1) / 90) * (hi - lo))
+        rec = loop.step_once()
+        if rec.held:
+            raise AssertionError(f"free_follow: the loop held the command at tick {k}: {rec.events}")
+    return _closure(rec.state.q, lo, hi)
+
+
+def _closure(q, lo, hi) -> float:
+    """Closure of q along the open -> closed pose line (least squares), 0 open, 1 closed."""
+    d = np.asarray(hi) - np.asarray(lo)
+    return float((np.asarray(q) - lo) @ d / (d @ d))
 
 
 def min_jerk_wrist(loop, start, goal, seconds: float):
@@ -124,7 +168,10 @@ __all__ = [
     "CONTACT_N",
     "IDLE_S",
     "LEAD_WINDOW_S",
+    "FOLLOW_TO",
+    "FOLLOW_TOL",
     "contact_lead",
+    "free_follow",
     "idle_drift",
     "min_jerk_wrist",
     "slider_episode",

@@ -7,11 +7,14 @@ files, other runs) is rolled out, as the issue "The foam cup survives" asks, on 
 that no demo (1_000_000..) and no reported trial (0.., 100..) uses:
 
 - idle drift: the command held still for 10 s in free space (eval.grasp_checks.idle_drift);
+- free follow: a slow grasp-slider drag to 0.7 in free space (eval.grasp_checks.free_follow): the
+  closure the hand ends at (holding still must not stop the model following slow intent);
 - the foam cup under the scripted novice and skilled operator (`--seeds` each) and on the
   studio's slider path (`--seeds`), with the CRP's lead over the operator at contact;
 - the other objects under the novice (`--other-seeds` each): the model must still carry them.
 
-Rule: a candidate drifting more than `--drift-max` rad is not eligible; among the eligible the
+Rule: a candidate drifting more than `--drift-max` rad, or ending the free-space drag more than
+`--follow-tol` closure units from 0.7, is not eligible; among the eligible the
 most episodes held (lifted and not deformed) wins; ties: the smaller lead at contact, then the
 name. If none is eligible the command says so and chooses among all (selection.json records
 it). The mode (CRP w/ or w/o current) follows each checkpoint's layout; every candidate must be
@@ -58,6 +61,8 @@ class Config:
     """validation seeds per other object (novice); 0 leaves them out"""
     drift_max: float = 0.1
     """rad: the largest idle drift an eligible candidate may show"""
+    follow_tol: float = 0.15
+    """closure units: how far from 0.7 an eligible candidate may end the free-space drag"""
 
     def validate(self) -> None:
         from hands.argcheck import fail, in_range
@@ -74,6 +79,7 @@ class Config:
         in_range(self, "seeds", 1, 1000)
         in_range(self, "other_seeds", 0, 1000)
         in_range(self, "drift_max", 0.0, 10.0)
+        in_range(self, "follow_tol", 0.0, 1.0)
 
 
 def validation_seeds(n: int) -> list[int]:
@@ -110,6 +116,7 @@ def assess(
 
     row: dict = {"checkpoint": str(path), "mode": mode}
     row["drift_rad"], row["drift_3s_rad"] = grasp_checks.idle_drift(assist)
+    row["follow_closure"] = grasp_checks.free_follow(mode, assist)
     held = episodes = 0
     leads: list[float] = []
     conditions = [(FOAM, op, seeds) for op in OPERATORS] + [(o, "novice", other_seeds) for o in objects]
@@ -151,17 +158,26 @@ def assess(
     return row
 
 
-def pick(rows: list[dict], drift_max: float) -> tuple[dict, bool]:
+def eligible_row(row: dict, drift_max: float, follow_tol: float) -> bool:
+    """Holds still at zero intent and follows a slow drag in free space (module docstring)."""
+    from eval.grasp_checks import FOLLOW_TO
+
+    return row["drift_rad"] <= drift_max and abs(row["follow_closure"] - FOLLOW_TO) <= follow_tol
+
+
+def pick(rows: list[dict], drift_max: float, follow_tol: float = 0.15) -> tuple[dict, bool]:
     """(the chosen row, whether any candidate was eligible): module docstring's rule."""
     if not rows:
         raise GraspSelectError("no candidates to select from")
-    eligible = [r for r in rows if r["drift_rad"] <= drift_max]
+    eligible = [r for r in rows if eligible_row(r, drift_max, follow_tol)]
     pool = eligible or rows
     lead = lambda r: r["lead_closure"] if r["lead_closure"] is not None else float("inf")  # noqa: E731
     return min(pool, key=lambda r: (-r["held"], lead(r), r["checkpoint"])), bool(eligible)
 
 
-def select(paths, out: Path, seeds: int, other_seeds: int, drift_max: float, log=print) -> dict:
+def select(
+    paths, out: Path, seeds: int, other_seeds: int, drift_max: float, follow_tol: float = 0.15, log=print
+) -> dict:
     """Assess every candidate, copy the chosen one to `out`, write `<out>.selection.json`."""
     from scenes.objects import OBJECTS
 
@@ -178,14 +194,16 @@ def select(paths, out: Path, seeds: int, other_seeds: int, drift_max: float, log
         row = assess(path, assist, mode, val[:seeds], val[:other_seeds], objects)
         log(
             f"{path}: held {row['held']}/{row['episodes']}, drift {row['drift_rad']:.3f} rad, "
+            f"free follow {row['follow_closure']:.2f}, "
             f"lead {row['lead_closure'] if row['lead_closure'] is None else round(row['lead_closure'], 3)}, "
             f"foam deformed {row['foam_cup_novice_deformed']}+{row['foam_cup_skilled_deformed']}"
             f"+{row['slider_deformed']} of {3 * seeds}"
         )
         rows.append(row)
-    chosen, eligible = pick(rows, drift_max)
+    chosen, eligible = pick(rows, drift_max, follow_tol)
     record = {
-        "rule": f"idle drift <= {drift_max} rad; then most episodes held (lifted, not deformed); "
+        "rule": f"idle drift <= {drift_max} rad and free follow within {follow_tol} of 0.7; "
+        "then most episodes held (lifted, not deformed); "
         "ties: smaller lead at contact, then name",
         "eligible_any": eligible,
         "seeds": val[:seeds],
@@ -203,10 +221,11 @@ def main(cfg: Config) -> int:
     import torch
 
     torch.set_num_threads(1)
-    record = select(cfg.checkpoints, cfg.out, cfg.seeds, cfg.other_seeds, cfg.drift_max)
+    record = select(cfg.checkpoints, cfg.out, cfg.seeds, cfg.other_seeds, cfg.drift_max, cfg.follow_tol)
     if not record["eligible_any"]:
         print(
-            f"select: WARNING no candidate holds still at zero intent (drift <= {cfg.drift_max} rad); "
+            f"select: WARNING no candidate holds still at zero intent (drift <= {cfg.drift_max} rad) "
+            f"and follows a slow drag (within {cfg.follow_tol} of 0.7); "
             "chose the one holding the most episodes among all",
             file=sys.stderr,
         )

@@ -79,30 +79,10 @@ def test_shipped_leap_model_follows_the_grasp_slider_in_free_space(name):
     a grasp-slider drag to 0.7 over 3 s, then let go; the hand ends near where the slider is.
     A wrist model runs on the hand in the free-space scene (the wrist pose of its demos).
     (Over 8 s the first with-current model does not follow: README, "Shipped checkpoints".)"""
-    from app.loop import ControlLoop, LoopConfig
-    from hands.sim import SimHand
-    from scenes import make_scene
+    from eval.grasp_checks import FOLLOW_TO, FOLLOW_TOL, free_follow
     from teleop.assist import load_crp_assist
 
-    spec = get_hand("leap")
-    scene = None
-    if "_wrist" in name:
-        scene = make_scene("free_space", seed=0)
-        hand = scene.hand
-    else:
-        hand = SimHand(spec)
-        hand.reset(seed=0)
-    loop = ControlLoop(hand, LoopConfig(hz=30), scene=scene)
     mode = CRP_NO_CURRENT if "no_current" in name else CRP_CURRENT
-    loop.set_assist(mode, load_crp_assist(FOLDER / name, mode, spec))
-    loop.set_mode(mode)
-    lo, hi = np.asarray(spec.open_pose), np.asarray(spec.closed_pose)
-
-    def closure(q):
-        return float((q - lo) @ (hi - lo) / ((hi - lo) @ (hi - lo)))
-
-    for k in range(180):  # 3 s ramp, 3 s hold at 30 Hz
-        loop.set_command(lo + 0.7 * min(1.0, (k + 1) / 90) * (hi - lo))
-        rec = loop.step_once()
-        assert rec.held == "", rec.events
-    assert abs(closure(rec.state.q) - 0.7) < 0.15, closure(rec.state.q)
+    assist = load_crp_assist(FOLDER / name, mode, get_hand("leap"))
+    closure = free_follow(mode, assist, on_arm="_wrist" in name)
+    assert abs(closure - FOLLOW_TO) < FOLLOW_TOL, closure

@@ -112,16 +112,22 @@ def test_observation_frame_feature_order_per_layout():
     n = 2
     q, cur, v = np.array([1.0, 2.0]), np.array([30.0, 40.0]), np.array([-5.0, -6.0])
     wp, goal = np.array([0.1, 0.2, 0.3]), np.arange(9.0) + 100
-    kw = dict(q=q, current=cur, v_intent=v, wrist_pos=wp, wrist_quat=IDENTITY, goal=goal)
+    qi = np.array([7.0, 8.0])
+    kw = dict(q=q, current=cur, v_intent=v, q_intent=qi, wrist_pos=wp, wrist_quat=IDENTITY, goal=goal)
     rot = [1, 0, 0, 0, 1, 0]  # identity: first two rotation-matrix columns
     np.testing.assert_array_equal(observation_frame("teleop", **kw), [-5, -6, 1, 2, 30, 40])
     np.testing.assert_array_equal(observation_frame("teleop_no_current", **kw), [-5, -6, 1, 2])
+    cmd = [-5, -6, 7, 8, 1, 2, *wp, *rot]  # v_intent, q_intent, q, wrist
+    np.testing.assert_allclose(observation_frame("teleop_wrist_cmd", **kw), [*cmd, 30, 40])
+    np.testing.assert_allclose(observation_frame("teleop_wrist_cmd_no_current", **kw), cmd)
     np.testing.assert_allclose(observation_frame("policy", **kw), [1, 2, *wp, *rot, 30, 40, *goal])
     np.testing.assert_allclose(observation_frame("policy_no_current", **kw), [1, 2, *wp, *rot, *goal])
     for name in LAYOUTS:
         assert observation_frame(name, **kw).shape == (LAYOUTS[name].obs_dim(n),)
     with pytest.raises(DatasetError, match="teleop needs 'v_intent'"):
         observation_frame("teleop", q=q, current=cur)
+    with pytest.raises(DatasetError, match="teleop_wrist_cmd needs 'q_intent'"):
+        observation_frame("teleop_wrist_cmd", **{**kw, "q_intent": None})
     with pytest.raises(DatasetError, match="unknown observation layout 'tele'"):
         observation_frame("tele", q=q)
     wt = np.array([0.4, 0.5, 0.6, *IDENTITY])
@@ -246,6 +252,29 @@ def test_relative_actions_are_offsets_from_q_at_the_chunk_start(tmp_path):
         build_dataset(tmp_path, "teleop", action_ref="delta", **kw)
 
 
+def test_cmd_layouts_see_the_command_from_the_chosen_stream_and_the_label_stays_the_action(tmp_path):
+    """teleop_wrist_cmd: q_intent and v_intent come from one stream, /action (intent_from="command")
+    or /intent ("intent"); the label is /action either way."""
+    n, T = get_hand("leap").n_joints, 9
+    rng = np.random.default_rng(2)
+    action = np.cumsum(rng.normal(0, 0.02, (T, n)), axis=0)
+    intent = action + np.linspace(0, 0.3, T)[:, None]  # the operator pushes on past the correction
+    path = _write(tmp_path / "split.h5", T=T, q_cmd=action)
+    with h5py.File(path, "a") as f:
+        f["intent"] = intent
+    ep = read_episode(path)
+    for source, stream in (("command", action), ("intent", intent)):
+        obs, act, _ = episode_arrays(ep, "teleop_wrist_cmd", intent_from=source)
+        np.testing.assert_allclose(obs[:, :n], intent_velocity(stream))
+        np.testing.assert_allclose(obs[:, n : 2 * n], stream)
+        np.testing.assert_allclose(obs[:, 2 * n : 3 * n], ep.qpos)
+        np.testing.assert_allclose(act, action)
+    # the paper's layout from the same episode is the cmd layout without the command's columns
+    plain, _, _ = episode_arrays(ep, "teleop_wrist", intent_from="intent")
+    cmd, _, _ = episode_arrays(ep, "teleop_wrist_cmd", intent_from="intent")
+    np.testing.assert_array_equal(np.delete(cmd, np.s_[n : 2 * n], axis=1), plain)
+
+
 def test_streamed_build_equals_the_per_episode_windows_concatenated(tmp_path):
     """build_dataset reads one episode at a time and fills its arrays in place; the samples are
     exactly the per-episode windows and chunks of the training split, concatenated in order."""
@@ -340,14 +369,17 @@ def test_small_motion_filter_drops_static_chunks(tmp_path):
     "hand,widths",
     [
         # n, then (obs, act) for teleop, teleop_no_current, policy, policy_no_current,
-        # teleop_wrist, teleop_wrist_no_current:
-        # 3n, 2n, n + 9 + n + 9, n + 9 + 9, 3n + 9, 2n + 9; actions n, n, n + 9, n + 9, n, n
+        # teleop_wrist, teleop_wrist_no_current, teleop_wrist_cmd, teleop_wrist_cmd_no_current:
+        # 3n, 2n, n + 9 + n + 9, n + 9 + 9, 3n + 9, 2n + 9, 4n + 9, 3n + 9;
+        # actions n, n, n + 9, n + 9, n, n, n, n
         ("leap", {"teleop": (48, 16), "teleop_no_current": (32, 16),
                   "policy": (50, 25), "policy_no_current": (34, 25),
-                  "teleop_wrist": (57, 16), "teleop_wrist_no_current": (41, 16)}),
+                  "teleop_wrist": (57, 16), "teleop_wrist_no_current": (41, 16),
+                  "teleop_wrist_cmd": (73, 16), "teleop_wrist_cmd_no_current": (57, 16)}),
         ("dex3", {"teleop": (21, 7), "teleop_no_current": (14, 7),
                   "policy": (32, 16), "policy_no_current": (25, 16),
-                  "teleop_wrist": (30, 7), "teleop_wrist_no_current": (23, 7)}),
+                  "teleop_wrist": (30, 7), "teleop_wrist_no_current": (23, 7),
+                  "teleop_wrist_cmd": (37, 7), "teleop_wrist_cmd_no_current": (30, 7)}),
     ],
 )  # fmt: skip
 def test_all_layouts_have_the_documented_widths(tmp_path, hand, widths):

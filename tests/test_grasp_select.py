@@ -18,8 +18,14 @@ WRIST = SHIPPED / "leap_grasp_teleop_wrist.pt"
 WRIST_NC = SHIPPED / "leap_grasp_teleop_wrist_no_current.pt"
 
 
-def _row(name, held, drift, lead):
-    return {"checkpoint": name, "held": held, "drift_rad": drift, "lead_closure": lead}
+def _row(name, held, drift, lead, follow=0.7):
+    return {
+        "checkpoint": name,
+        "held": held,
+        "drift_rad": drift,
+        "lead_closure": lead,
+        "follow_closure": follow,
+    }
 
 
 def test_pick_drift_first_then_held_then_lead():
@@ -31,6 +37,10 @@ def test_pick_drift_first_then_held_then_lead():
     assert (chosen["checkpoint"], eligible) == ("b", False)  # none eligible: the most held, flagged
     chosen, _ = pick([_row("a", 3, 0.0, None), _row("b", 3, 0.0, 0.3)], drift_max=0.1)
     assert chosen["checkpoint"] == "b"  # no contact measured ranks after any measured lead
+    # one that holds still but no longer follows a slow drag is not eligible either
+    rows = [_row("still", 9, 0.0, 0.0, follow=0.3), _row("follows", 4, 0.05, 0.0, follow=0.62)]
+    assert pick(rows, drift_max=0.1)[0]["checkpoint"] == "follows"
+    assert pick(rows, drift_max=0.1, follow_tol=0.5)[0]["checkpoint"] == "still"
 
 
 def test_refuses_a_mix_of_modes_and_a_missing_file_naming_them(tmp_path, capsys):
@@ -52,11 +62,23 @@ def test_idle_drift_is_zero_for_retargeting_and_large_for_an_untrained_model(tmp
     assert drift == drift_3s and drift > 0.1  # random weights pull the fingers off the command
 
 
+def test_free_follow_ends_at_the_slider_under_retargeting_and_not_under_an_untrained_model(tmp_path):
+    from eval.grasp_select import load_candidate
+    from teleop.assist import RETARGETING
+
+    for to in (0.3, grasp_checks.FOLLOW_TO):
+        assert abs(grasp_checks.free_follow(RETARGETING, to=to) - to) < 0.05
+    # random weights put the fingers somewhere of their own: not where a drag to 0.3 ends
+    path = untrained_checkpoint(tmp_path / "u.pt", get_hand("leap"), layout="teleop_wrist")
+    assist, mode = load_candidate(path)
+    assert abs(grasp_checks.free_follow(mode, assist, to=0.3) - 0.3) > grasp_checks.FOLLOW_TOL
+
+
 def test_select_rolls_out_each_candidate_and_keeps_the_one_that_holds(tmp_path, capsys):
     untrained = untrained_checkpoint(tmp_path / "untrained.pt", get_hand("leap"), layout="teleop_wrist")
     out = tmp_path / "chosen" / "best.pt"
     args = ["select", str(untrained), str(WRIST), "--seeds", "1", "--other-seeds", "0", "--out", str(out)]
-    args += ["--drift-max", "3.0"]  # both eligible: the choice is made by the episodes held
+    args += ["--drift-max", "3.0", "--follow-tol", "1.0"]  # both eligible: the choice is by episodes held
     assert cli(args) == 0
     record = json.loads(out.with_name("best.pt.selection.json").read_text())
     rows = {r["checkpoint"]: r for r in record["candidates"]}
@@ -66,6 +88,7 @@ def test_select_rolls_out_each_candidate_and_keeps_the_one_that_holds(tmp_path, 
     for row in rows.values():
         assert row["episodes"] == 3 and 0 <= row["held"] <= 3  # foam cup: novice, skilled, slider path
         assert np.isfinite(row["drift_rad"]) and row["mode"] == "CRP w/ current"
+        assert np.isfinite(row["follow_closure"])
     assert "selected" in capsys.readouterr().out
 
 

@@ -148,8 +148,12 @@ def test_loading_for_another_hand_or_layout_is_a_clear_error(tmp_path):
 # --- the per-tick call -----------------------------------------------------------------------
 
 
+WRIST = (np.array([0.0, -0.15, 0.3]), np.array([1.0, 0.0, 0.0, 0.0]))
+
+
 def _reference_run(path: Path, ticks, M: int, alpha: float) -> list[np.ndarray]:
-    """The policy's computation spelled out with the eager model (no jit, no shared buffers)."""
+    """The policy's computation spelled out with the eager model (no jit, no shared buffers);
+    layouts that observe the wrist see `WRIST`."""
     ckpt = load_checkpoint(path)
     model, spec = ckpt.build_model(), get_hand(ckpt.hand)
     norm = Normalization.from_dict(ckpt.normalization)
@@ -158,9 +162,16 @@ def _reference_run(path: Path, ticks, M: int, alpha: float) -> list[np.ndarray]:
     for state, q_cmd in ticks:
         v = np.zeros(spec.n_joints) if prev is None else q_cmd - prev
         prev = q_cmd
-        frames.append(
-            norm.obs.normalize(observation_frame(ckpt.layout, q=state.q, current=state.current, v_intent=v))
+        frame = observation_frame(
+            ckpt.layout,
+            q=state.q,
+            current=state.current,
+            v_intent=v,
+            q_intent=q_cmd,
+            wrist_pos=WRIST[0],
+            wrist_quat=WRIST[1],
         )
+        frames.append(norm.obs.normalize(frame))
         window = [frames[0]] * (ckpt.H - len(frames)) + frames[-ckpt.H :]
         with torch.no_grad():
             chunk = model(torch.tensor(np.stack(window)[None], dtype=torch.float32)).chunk[0].numpy()
@@ -170,18 +181,22 @@ def _reference_run(path: Path, ticks, M: int, alpha: float) -> list[np.ndarray]:
     return outs
 
 
-@pytest.mark.parametrize("layout", ["teleop", "teleop_no_current"])
+@pytest.mark.parametrize(
+    "layout",
+    ["teleop", "teleop_no_current", "teleop_wrist", "teleop_wrist_cmd", "teleop_wrist_cmd_no_current"],
+)
 def test_policy_tick_matches_the_spelled_out_computation(tmp_path, layout):
     path = make_checkpoint(tmp_path / "p.pt", layout, "leap", seed=1)
     ticks = states("leap", 14, seed=1)  # longer than H: the window slides
     expected = _reference_run(path, ticks, M=3, alpha=0.6)
+    kw = {"wrist": WRIST} if LAYOUTS[layout].observes_wrist else {}
     for jit, fast in ((False, False), (True, False), (False, True), (True, True)):
         policy = CRPPolicy.load(path, M=3, alpha=0.6, jit=jit, fast=fast)
-        got = [policy(s, q_cmd=c) for s, c in ticks]
+        got = [policy(s, q_cmd=c, **kw) for s, c in ticks]
         for t, (a, b) in enumerate(zip(got, expected)):
             np.testing.assert_allclose(a, b, atol=1e-5, err_msg=f"tick {t}, jit={jit}, fast={fast}")
         policy.reset()  # a reset policy repeats its first run
-        np.testing.assert_allclose(policy(*ticks[0][:1], q_cmd=ticks[0][1]), expected[0], atol=1e-5)
+        np.testing.assert_allclose(policy(*ticks[0][:1], q_cmd=ticks[0][1], **kw), expected[0], atol=1e-5)
         assert policy.wrist_target is None
 
 
@@ -221,7 +236,7 @@ def test_fast_tick_gives_the_reference_q_ref_on_a_shipped_checkpoint(path):
     forward on the whole chunk): 50 seeded random ticks, the same q_ref within float32 rounding."""
     fast, ref = CRPPolicy.load(path), CRPPolicy.load(path, fast=False)
     rng = np.random.default_rng(5)
-    wrist = (np.array([0.0, -0.15, 0.3]), np.array([1.0, 0.0, 0.0, 0.0]))
+    wrist = WRIST
     for t, (state, q_cmd) in enumerate(states(fast.hand_name, 50, seed=3)):
         if fast._lay.observes_wrist:
             pos = wrist[0] + rng.normal(0, 0.01, 3)
