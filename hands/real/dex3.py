@@ -153,8 +153,18 @@ class Dex3Hand(Hand):
 
     def _on_state(self, reader) -> None:
         """DDS listener thread: take every waiting sample, keep the newest with its arrival time."""
+        from cyclonedds.core import DDSException
+
+        if self._closed:
+            return  # a sample arriving while close() deletes the reader: nobody reads it any more
+        try:
+            taken = reader.take(N=16)
+        except DDSException:
+            if self._closed:  # close() deleted the reader between the check and the take
+                return
+            raise
         # InvalidSample entries (a writer went away) carry no data
-        samples = [x for x in reader.take(N=16) if hasattr(x, "motor_state")]
+        samples = [x for x in taken if hasattr(x, "motor_state")]
         if not samples:
             return
         now = time.monotonic()
