@@ -12,7 +12,8 @@ Held-out evaluation runs every epoch as deployed: latent zero, no dropout;
 `eval_ref` is the held-out chunk MSE and picks `best.pt`.
 
 Files in `--out`:
-    metrics.jsonl      one JSON object per epoch (losses, lambda_KL, lr, time, samples/s)
+    metrics.jsonl      one JSON object per epoch (losses, lambda_KL, lr and the epoch's last lr, time,
+                       samples/s)
     --progress-file    (optional, anywhere) the epoch under way: samples done of how many, rewritten
                        about once a second, so a watcher sees progress inside a long epoch
     epoch_XXXX.pt      a checkpoint every `checkpoint_every` epochs (the newest `keep_checkpoints`)
@@ -25,6 +26,8 @@ Presets (`--preset`):
            ~300 frames train in under 15 min on two CPU cores. The larger batch halves the
            per-sample overhead of small CPU matmuls; the higher lr makes up for fewer steps.
 Explicit `--epochs/--lr/--batch-size/--kl-weight/--kl-anneal-epochs` override the preset.
+Learning rate (`--lr-schedule`): constant (the paper's and ACT's), or cosine from lr at the run's
+first step to lr * lr_min_ratio at its last, set per step (a resumed run continues the curve).
 
 Scale-out: `torchrun --nproc_per_node N -m crp.train --data ...` runs DistributedDataParallel
 (gloo on CPU, NCCL on CUDA). `batch_size` is the global batch: every rank draws the same
@@ -102,6 +105,12 @@ class Config:
     current_weight: float = 0.1
     """lambda_cur of the auxiliary current loss (layouts that observe current)"""
     weight_decay: float = 1e-2
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """constant (the paper's, ACT's) or cosine: per step from lr down to lr * lr_min_ratio at the
+    last step of the run, so the last epochs move the weights little (their grip no longer swings
+    from one saved epoch to the next as much)"""
+    lr_min_ratio: float = 0.05
+    """cosine: the last step's lr as a share of lr"""
     horizon: int = 10
     """H, observation frames"""
     chunk: int = 10
@@ -168,6 +177,7 @@ class Config:
         a.positive(self, "lr")
         for name in ("kl_weight", "current_weight", "weight_decay", "motion_eps"):
             a.at_least(self, name, 0.0)
+        a.in_range(self, "lr_min_ratio", 0.0, 1.0)
         a.in_range(self, "eval_fraction", 0.0, 1.0, hi_open=True)
         a.in_range(self, "dropout", 0.0, 1.0, hi_open=True)
         a.at_least(self, "keep_checkpoints", 0)
@@ -208,6 +218,16 @@ def kl_weight_at(epoch: int, max_weight: float, anneal_epochs: int) -> float:
     if max_weight < 0:
         raise TrainError(f"kl_weight must be >= 0, got {max_weight}")
     return max_weight * min(1.0, (epoch + 1) / anneal_epochs)
+
+
+def lr_at(progress: float, lr: float, schedule: str, min_ratio: float) -> float:
+    """The learning rate at `progress` = step / (the run's steps - 1), 0..1 (module docstring)."""
+    if schedule == "constant":
+        return lr
+    if schedule == "cosine":
+        p = min(1.0, max(0.0, progress))
+        return lr * (min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * p)))
+    raise TrainError(f"unknown lr schedule {schedule!r}; available: constant, cosine")
 
 
 def layout_observes_current(layout: str) -> bool:
@@ -390,7 +410,7 @@ class _ProgressFile:
 
 
 def _train_epoch(
-    model, ddp_model, opt, data, global_batch, lam_kl, cfg, use_current, d, bar, epoch, report=None
+    model, ddp_model, opt, data, global_batch, lam_kl, cfg, use_current, d, bar, epoch, report=None, lr=None
 ):
     """One pass over the training split in the order a single process would take.
 
@@ -398,6 +418,8 @@ def _train_epoch(
     of `global_batch` samples is split into contiguous rank shares, and each rank's loss is its
     per-sample sum times world / global_batch, so DDP's gradient average is the global batch mean
     (uneven shares included). A trailing batch with fewer samples than ranks is skipped (world > 1 only).
+    lr: (base lr, epochs of the run): each step's lr follows `cfg.lr_schedule`; None leaves the
+    optimizer's lr as it is.
     """
     obs, action, current = data
     n, dev, latent = len(obs), obs.device, model.cfg.latent_dim
@@ -406,7 +428,13 @@ def _train_epoch(
     params = [p for p in model.parameters() if p.requires_grad]
     ddp_model.train()
     sums = torch.zeros(5, dtype=torch.float64, device=dev)  # loss, ref, kl, cur (sample sums), count
+    steps = -(-n // global_batch)
     for step, start in enumerate(range(0, n, global_batch)):
+        if lr is not None:
+            base, epochs = lr
+            progress = (epoch * steps + step) / max(1, epochs * steps - 1)
+            for group in opt.param_groups:
+                group["lr"] = lr_at(progress, base, cfg.lr_schedule, cfg.lr_min_ratio)
         gidx = perm[start : start + global_batch]
         gb = len(gidx)
         noise_all = torch.randn(gb, latent, generator=g)
@@ -611,12 +639,14 @@ def _train(cfg: Config, hp: Preset, ds, d: _Dist) -> TrainResult:
                 bar,
                 epoch,
                 report,
+                lr=(hp.lr, hp.epochs),
             )
             train_seconds = time.perf_counter() - t0
             row |= _evaluate(model, eval_data, d, use_current)
             row |= {
                 "kl_weight": lam_kl,
                 "lr": hp.lr,
+                "lr_end": opt.param_groups[0]["lr"],  # the epoch's last step's (lr_schedule)
                 "seconds": time.perf_counter() - t0,
                 "samples_per_s": n_train / train_seconds,
             }

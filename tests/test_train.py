@@ -27,7 +27,7 @@ from crp.checkpoint import load_checkpoint
 from crp.data import Dataset, Samples, build_dataset
 from crp.episode import EpisodeMeta, write_episode
 from crp.errors import TrainError
-from crp.train import PRESETS, Config, kl_weight_at, layout_observes_current, train
+from crp.train import PRESETS, Config, kl_weight_at, layout_observes_current, lr_at, train
 from hands.spec import get_hand
 
 torch.set_num_threads(1)
@@ -124,6 +124,29 @@ def test_kl_schedule_values():
         kl_weight_at(0, 1e-5, 0)
     with pytest.raises(TrainError, match="kl_weight"):
         kl_weight_at(0, -1.0, 10)
+
+
+def test_lr_schedule_values():
+    assert lr_at(0.0, 1e-3, "constant", 0.05) == lr_at(1.0, 1e-3, "constant", 0.05) == 1e-3
+    assert lr_at(0.0, 1e-3, "cosine", 0.05) == pytest.approx(1e-3)
+    assert lr_at(0.5, 1e-3, "cosine", 0.05) == pytest.approx(1e-3 * (0.05 + 0.95 * 0.5))
+    assert lr_at(1.0, 1e-3, "cosine", 0.05) == pytest.approx(5e-5)
+    assert lr_at(1.0, 1e-3, "cosine", 0.0) == pytest.approx(0.0, abs=1e-18)
+    with pytest.raises(TrainError, match="unknown lr schedule 'step'"):
+        lr_at(0.5, 1e-3, "step", 0.05)
+
+
+def test_a_cosine_run_ends_at_the_minimum_lr(episodes, tmp_path):
+    folder, _ = episodes
+    ds = build_dataset([folder], "teleop")
+    cosine = train(tiny_cfg(tmp_path / "cos", lr_schedule="cosine", lr_min_ratio=0.1), dataset=ds)
+    ends = [r["lr_end"] for r in cosine.history]
+    assert all(a > b for a, b in zip(ends, ends[1:])) and ends[-1] == pytest.approx(3e-4)  # 0.1 x 3e-3
+    assert all(r["lr"] == 3e-3 for r in cosine.history)  # the base lr, as before
+    const = train(tiny_cfg(tmp_path / "const"), dataset=ds)
+    assert [r["lr_end"] for r in const.history] == [3e-3] * 4
+    # the first step is at the base lr either way; the runs part after it
+    assert const.history[-1]["train_loss"] != pytest.approx(cosine.history[-1]["train_loss"], rel=1e-3)
 
 
 def test_presets_follow_the_paper_table():
