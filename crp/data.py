@@ -29,8 +29,12 @@ Per episode of T frames, n hand joints:
   or "relative" (each chunk entry's hand joints minus the measured q at the chunk's first frame,
   the window's last frame: the model predicts the offset from where the hand is, the PD error
   that sets the grip force, so its normalized range is that offset's (~0.5 rad) rather than the
-  joint range's (~2-3 rad); wrist targets stay absolute). `crp.policy` adds the q of the tick a
-  chunk was predicted at back before it aggregates; the choice is stored with the normalization;
+  joint range's (~2-3 rad); wrist targets stay absolute), or "command" (teleop layouts: minus the
+  operator's command at the chunk's first frame, from the intent stream `intent_from` names: the
+  model predicts its correction of the operator, 0 = follow them, so following in free space and
+  holding still at zero intent are its default rather than something to learn; not the paper's).
+  `crp.policy` adds the q (or command) of the tick a chunk was predicted at back before it
+  aggregates; the choice is stored with the normalization;
 - observation windows o[t-H+1 .. t], padded at the start by repeating frame 0;
 - action chunks a[t .. t+K-1]. At the episode end the chunk is padded by
   repeating the last action (as ACT does): the hand holds its final command, and
@@ -264,15 +268,16 @@ def motion_mask(chunks: np.ndarray, eps: float) -> np.ndarray:
 
 
 def relative_to_q(chunks: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(T, K, A) absolute chunks, (T, n) measured q -> the chunks with their first n (hand joint)
-    columns minus q at each chunk's first frame (`action_ref="relative"`); the input is untouched."""
+    """(T, K, A) absolute chunks, (T, n) measured q (or, for `action_ref="command"`, the command)
+    -> the chunks with their first n (hand joint) columns minus q at each chunk's first frame
+    (`action_ref="relative"`); the input is untouched."""
     out = np.array(chunks, dtype=np.float64)
     n = np.shape(q)[-1]
     out[..., :n] -= np.asarray(q, dtype=np.float64)[:, None, :]
     return out
 
 
-ACTION_REFS = ("absolute", "relative")
+ACTION_REFS = ("absolute", "relative", "command")
 
 
 # --- normalization ----------------------------------------------------------------------
@@ -336,7 +341,8 @@ class Normalization:
 
     @property
     def relative(self) -> bool:
-        return self.action_ref == "relative"
+        """The hand joints of a chunk are offsets (from q or from the command), not targets."""
+        return self.action_ref != "absolute"
 
     def to_dict(self) -> dict:
         d = {"obs": self.obs.to_dict(), "action": self.action.to_dict(), "current": self.current.to_dict()}
@@ -476,7 +482,7 @@ def episode_arrays(
 
 
 def _samples(parts: list, H: int, K: int, norm: Normalization, motion_eps: float | None, D, A, n) -> Samples:
-    """Windows of `parts` [(episode index, obs, act, cur, q)] written straight into arrays sized once
+    """Windows of `parts` [(episode index, obs, act, cur, ref)] written straight into arrays sized once
     (no list of per-episode windows to concatenate: the peak memory is the result, not twice it)."""
     keeps = [
         motion_mask(action_chunks(act, K), motion_eps) if motion_eps is not None else np.ones(len(act), bool)
@@ -490,13 +496,13 @@ def _samples(parts: list, H: int, K: int, norm: Normalization, motion_eps: float
         np.empty(total, np.int64),
     )
     at = 0
-    for (idx, obs, act, cur, q), keep in zip(parts, keeps):
+    for (idx, obs, act, cur, ref), keep in zip(parts, keeps):
         # normalize per frame, then window: the same values, H (K) times less arithmetic
         m = int(keep.sum())
         obs_n = norm.obs.normalize(obs).astype(np.float32)
         out.obs[at : at + m] = history_windows(obs_n, H)[keep]
         if norm.relative:  # per chunk: the offset depends on the chunk's first frame
-            offsets = relative_to_q(action_chunks(act, K)[keep], q[keep])
+            offsets = relative_to_q(action_chunks(act, K)[keep], ref[keep])
             out.action[at : at + m] = norm.action.normalize(offsets)
         else:
             act_n = norm.action.normalize(act).astype(np.float32)
@@ -536,6 +542,11 @@ def build_dataset(
         raise DatasetError(f"H and K must be >= 1, got H={H}, K={K}")
     if action_ref not in ACTION_REFS:
         raise DatasetError(f"unknown action reference {action_ref!r}; available: {', '.join(ACTION_REFS)}")
+    if action_ref == "command" and not lay.command:
+        raise DatasetError(
+            "action_ref='command' needs a layout that observes the operator's command "
+            f"(teleop_wrist_cmd*); {lay.name} does not"
+        )
     # one episode in memory at a time: each is read, validated and turned into its per-frame
     # arrays, then dropped (a paper-size set's episodes would otherwise all be held at once)
     files, per_ep, skipped = [], [], []
@@ -554,7 +565,9 @@ def build_dataset(
         any_intent |= ep.intent is not None
         if failed is None and not (skipped and not skip_invalid):
             try:
-                per_ep.append((*episode_arrays(ep, lay, intent_from), np.asarray(ep.qpos, np.float64)))
+                # the stream a relative chunk is an offset from: q, or the operator's command
+                ref = episode_intent(ep, intent_from) if action_ref == "command" else ep.qpos
+                per_ep.append((*episode_arrays(ep, lay, intent_from), np.asarray(ref, np.float64)))
                 files.append(ep.path)
             except CatStudioError as exc:  # raised once every file is validated (invalid ones first)
                 failed = exc
@@ -572,7 +585,7 @@ def build_dataset(
             f"(first: {first_path})"
         )
     train_idx, eval_idx = split_episodes(len(files), eval_fraction, seed)
-    if action_ref == "relative":  # the statistics of what the model predicts: the chunks' offsets
+    if action_ref != "absolute":  # the statistics of what the model predicts: the chunks' offsets
         ranges = [MinMax.fit(relative_to_q(action_chunks(per_ep[i][1], K), per_ep[i][3])) for i in train_idx]
         lo, hi = np.min([r.lo for r in ranges], axis=0), np.max([r.hi for r in ranges], axis=0)
         action_stats = MinMax(lo=lo, hi=hi)

@@ -9,8 +9,9 @@ Per tick `policy(state, q_cmd=..., goal=..., wrist=...)`:
    M most recent predictions: q_exec = sum_m alpha^m q^(t-m)_t / sum_m alpha^m, m = 0 the
    newest, where q^(t-m)_t is entry m of the chunk predicted m ticks ago;
 4. denormalize and clamp the hand joints to the spec's limits. A checkpoint trained with
-   `action_ref="relative"` (crp.data) predicts offsets from the measured q: each prediction gets
-   the q of the tick it was made at added back before it joins the average (so every entry of
+   `action_ref="relative"` (crp.data) predicts offsets from the measured q, one trained with
+   `action_ref="command"` offsets from the operator's command: each prediction gets the q (the
+   command) of the tick it was made at added back before it joins the average (so every entry of
    the average is a joint target, as with absolute chunks).
 
 Teleop layouts need `q_cmd` (teleop_wrist layouts also `wrist`); policy layouts need `goal` (9,) and
@@ -175,6 +176,12 @@ class CRPPolicy:
         self._obs_mul, self._obs_add = 2.0 / obs.scale, -2.0 * obs.lo / obs.scale - 1.0
         self._act_mul, self._act_add = act.scale / 2.0, act.scale / 2.0 + act.lo
         self._relative = self.norm.relative
+        self._from_command = self.norm.action_ref == "command"
+        if self._from_command and not self._lay.command:
+            raise PolicyError(
+                f"checkpoint {checkpoint.path}: action_ref 'command' with layout {self.layout}, "
+                "which does not observe the operator's command the offsets are from"
+            )
         self._rows = np.zeros((M, M, mc.act_dim))  # denormalized: joint targets
         self._diag = np.arange(M)
         w = self._agg.weights
@@ -211,7 +218,7 @@ class CRPPolicy:
         """The un-normalized observation frame (D,); `check` validates and converts each input."""
         n, lay = self.n, self._lay
         kw = {"q": check(state.q, n, "state.q")}
-        self._q = kw["q"]  # a relative checkpoint's chunk is an offset from it
+        self._ref = kw["q"]  # a relative checkpoint's chunk is an offset from it (or from the command)
         if lay.current:
             kw["current"] = check(state.current, n, "state.current")
         if lay.intent:
@@ -219,6 +226,8 @@ class CRPPolicy:
             kw["v_intent"] = np.zeros(n) if self._prev_cmd is None else cmd - self._prev_cmd
             kw["q_intent"] = cmd
             self._prev_cmd = cmd
+            if self._from_command:
+                self._ref = cmd
         if lay.observes_wrist:
             if wrist is None or len(wrist) != 2:
                 raise PolicyError(f"layout {self.layout} needs wrist=(pos (3,), quat wxyz (4,))")
@@ -259,7 +268,7 @@ class CRPPolicy:
         np.multiply(rows, self._act_mul, out=r[0])
         r[0] += self._act_add
         if self._relative:
-            r[0, :, : self.n] += self._q
+            r[0, :, : self.n] += self._ref
         k = self._n_rows = min(self._n_rows + 1, self.M)
         d = self._diag[:k]
         action = self._mix[k] @ r[d, d]
@@ -282,7 +291,7 @@ class CRPPolicy:
             raise PolicyError(f"checkpoint {self.checkpoint.path} predicted a non-finite CRP chunk")
         chunk = self.norm.action.denormalize(chunk)
         if self._relative:
-            chunk[:, : self.n] += self._q
+            chunk[:, : self.n] += self._ref
         action = self._agg.push(chunk)
         if self._lay.policy:
             self.wrist_target = (action[self.n : self.n + 3].copy(), rot6d_to_quat(action[self.n + 3 :]))

@@ -120,9 +120,9 @@ class Config:
     """small-motion filter threshold (rad) for policy datasets; None keeps every chunk"""
     intent_from: Literal["command", "intent"] = "command"
     """teleop layouts: intent velocity from /action (the paper's) or from /intent (crp.data)"""
-    action_ref: Literal["absolute", "relative"] = "absolute"
-    """action chunks as joint targets (the paper's) or as offsets from the measured q at the chunk's
-    first frame (crp.data; the policy adds q back)"""
+    action_ref: Literal["absolute", "relative", "command"] = "absolute"
+    """action chunks as joint targets (the paper's), as offsets from the measured q at the chunk's
+    first frame, or (teleop) from the operator's command there (crp.data; the policy adds it back)"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     seed: int = 0
     resume: bool = False

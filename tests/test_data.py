@@ -252,6 +252,33 @@ def test_relative_actions_are_offsets_from_q_at_the_chunk_start(tmp_path):
         build_dataset(tmp_path, "teleop", action_ref="delta", **kw)
 
 
+def test_command_actions_are_offsets_from_the_intent_stream_at_the_chunk_start(tmp_path):
+    """action_ref="command": the chunk's joints minus the operator's command (the stream
+    `intent_from` names) at the chunk's first frame; a layout without the command is refused."""
+    n = get_hand("leap").n_joints
+    for i in range(3):
+        path = _write(tmp_path / f"e{i}.h5", T=14, offset=0.2 * i, seed=i)
+        with h5py.File(path, "a") as f:  # the operator pushes on past the label
+            f["intent"] = f["action"][()] + np.linspace(0, 0.4, 14)[:, None] * np.ones(n)
+    kw = dict(H=3, K=4, eval_fraction=0.34, seed=2)
+    ab = build_dataset(tmp_path, "teleop_wrist_cmd", intent_from="intent", **kw)
+    for source in ("intent", "command"):
+        cmd = build_dataset(tmp_path, "teleop_wrist_cmd", intent_from=source, action_ref="command", **kw)
+        assert cmd.normalization.relative and cmd.normalization.to_dict()["action_ref"] == "command"
+        for split_c, split_a, names in (
+            (cmd.train, ab.train, cmd.train_episodes),
+            (cmd.eval, ab.eval, cmd.eval_episodes),
+        ):
+            eps = [read_episode(p) for p in names]
+            stream = np.concatenate([e.intent if source == "intent" else e.action for e in eps])
+            offsets = cmd.normalization.action.denormalize(split_c.action.astype(np.float64))
+            targets = ab.normalization.action.denormalize(split_a.action.astype(np.float64))
+            np.testing.assert_allclose(offsets + stream[:, None, :], targets, atol=1e-5)
+    for layout in ("policy", "teleop_wrist"):  # no command observed: the offsets' origin is unseen
+        with pytest.raises(DatasetError, match=f"action_ref='command' needs .* {layout} does not"):
+            build_dataset(tmp_path, layout, action_ref="command", **kw)
+
+
 def test_cmd_layouts_see_the_command_from_the_chosen_stream_and_the_label_stays_the_action(tmp_path):
     """teleop_wrist_cmd: q_intent and v_intent come from one stream, /action (intent_from="command")
     or /intent ("intent"); the label is /action either way."""

@@ -227,6 +227,33 @@ def test_a_relative_checkpoint_adds_the_q_of_each_prediction_back(tmp_path):
             np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f"tick {t}, fast={fast}")
 
 
+def test_a_command_checkpoint_adds_the_command_of_each_prediction_back(tmp_path):
+    """action_ref="command": prediction m ticks old is an offset from the operator's command of
+    that tick; the tick adds it back before the average (fast and reference ticks alike)."""
+    spec = get_hand("leap")
+    n = spec.n_joints
+    lo, hi = -0.3 * np.ones(n), 0.3 * np.ones(n)
+    kw = dict(seed=4, act_lo=lo, act_hi=hi)
+    cmd = make_checkpoint(tmp_path / "cmd.pt", "teleop_wrist_cmd", action_ref="command", **kw)
+    ab = make_checkpoint(tmp_path / "abs.pt", "teleop_wrist_cmd", **kw)  # the same net, offsets as targets
+    ticks = states("leap", 12, seed=4)
+    w = 0.5 ** np.arange(3)
+    for fast in (True, False):
+        p_cmd, p_abs = CRPPolicy.load(cmd, fast=fast), CRPPolicy.load(ab, fast=fast)
+        cmds = []
+        for t, (state, q_cmd) in enumerate(ticks):
+            cmds.insert(0, q_cmd)
+            k = min(t + 1, 3)
+            offset_avg = p_abs(state, q_cmd=q_cmd, wrist=WRIST)
+            c_avg = (w[:k, None] * np.stack(cmds[:k])).sum(axis=0) / w[:k].sum()
+            want = np.clip(offset_avg + c_avg, spec.lower_array, spec.upper_array)
+            got = p_cmd(state, q_cmd=q_cmd, wrist=WRIST)
+            np.testing.assert_allclose(got, want, atol=1e-5, err_msg=f"tick {t}, fast={fast}")
+    bad = make_checkpoint(tmp_path / "bad.pt", "teleop_wrist", action_ref="command", **kw)
+    with pytest.raises(PolicyError, match="action_ref 'command' with layout teleop_wrist"):
+        CRPPolicy.load(bad)
+
+
 SHIPPED = sorted((Path(__file__).resolve().parents[1] / "crp" / "checkpoints").glob("*.pt"))
 
 
