@@ -479,9 +479,17 @@ def test_emulator_rejects_eeprom_writes_with_torque_on_and_serves_fast_sync_read
             group = sdk.GroupSyncRead(port, ph, dxl.STATE_ADDR, dxl.STATE_LEN)
             for i in range(16):
                 group.addParam(i)
+            # the emulator's physics runs between bus transactions: the read lies between the
+            # registers just before and just after it (the hand settles by a few ticks)
+            before = np.asarray(emu.registers("present_position"))
             assert group.fastSyncRead() == sdk.COMM_SUCCESS
-            got = [group.getData(i, 132, 4) for i in range(16)]
-            assert got == list(emu.registers("present_position"))
+            after = np.asarray(emu.registers("present_position"))
+            got = np.array([group.getData(i, 132, 4) for i in range(16)])
+            assert np.all(got >= np.minimum(before, after)) and np.all(got <= np.maximum(before, after)), (
+                got,
+                before,
+                after,
+            )
             # Indirect Data reads the byte its Indirect Address points at
             assert sdk_call(ph.write2ByteTxRx, port, 8, 168, 132) == (sdk.COMM_SUCCESS, 0)
             value, result, _ = sdk_call(ph.read1ByteTxRx, port, 8, 208)
