@@ -88,6 +88,7 @@ def free_follow(mode: str, assist=None, on_arm: bool = True, to: float = FOLLOW_
     from hands.sim import SimHand
     from hands.spec import get_hand
     from scenes import make_scene
+    from scenes.operators import Synergy
     from teleop.assist import MODE_USES_CURRENT
 
     spec = get_hand("leap")
@@ -107,13 +108,7 @@ def free_follow(mode: str, assist=None, on_arm: bool = True, to: float = FOLLOW_
         rec = loop.step_once()
         if rec.held:
             raise AssertionError(f"free_follow: the loop held the command at tick {k}: {rec.events}")
-    return _closure(rec.state.q, lo, hi)
-
-
-def _closure(q, lo, hi) -> float:
-    """Closure of q along the open -> closed pose line (least squares), 0 open, 1 closed."""
-    d = np.asarray(hi) - np.asarray(lo)
-    return float((np.asarray(q) - lo) @ d / (d @ d))
+    return Synergy(pre=lo, direction=hi - lo).closure_of(rec.state.q)  # 0 open pose, 1 closed
 
 
 def min_jerk_wrist(loop, start, goal, seconds: float):

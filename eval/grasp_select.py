@@ -36,6 +36,7 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from eval.grasp_checks import FOLLOW_TO, FOLLOW_TOL
 from hands.errors import CatStudioError
 
 SELECT_SEED_BASE = 3_500_000
@@ -61,7 +62,7 @@ class Config:
     """validation seeds per other object (novice); 0 leaves them out"""
     drift_max: float = 0.1
     """rad: the largest idle drift an eligible candidate may show"""
-    follow_tol: float = 0.15
+    follow_tol: float = FOLLOW_TOL
     """closure units: how far from 0.7 an eligible candidate may end the free-space drag"""
 
     def validate(self) -> None:
@@ -160,12 +161,10 @@ def assess(
 
 def eligible_row(row: dict, drift_max: float, follow_tol: float) -> bool:
     """Holds still at zero intent and follows a slow drag in free space (module docstring)."""
-    from eval.grasp_checks import FOLLOW_TO
-
     return row["drift_rad"] <= drift_max and abs(row["follow_closure"] - FOLLOW_TO) <= follow_tol
 
 
-def pick(rows: list[dict], drift_max: float, follow_tol: float = 0.15) -> tuple[dict, bool]:
+def pick(rows: list[dict], drift_max: float, follow_tol: float = FOLLOW_TOL) -> tuple[dict, bool]:
     """(the chosen row, whether any candidate was eligible): module docstring's rule."""
     if not rows:
         raise GraspSelectError("no candidates to select from")
@@ -176,7 +175,13 @@ def pick(rows: list[dict], drift_max: float, follow_tol: float = 0.15) -> tuple[
 
 
 def select(
-    paths, out: Path, seeds: int, other_seeds: int, drift_max: float, follow_tol: float = 0.15, log=print
+    paths,
+    out: Path,
+    seeds: int,
+    other_seeds: int,
+    drift_max: float,
+    follow_tol: float = FOLLOW_TOL,
+    log=print,
 ) -> dict:
     """Assess every candidate, copy the chosen one to `out`, write `<out>.selection.json`."""
     from scenes.objects import OBJECTS
