@@ -21,7 +21,9 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -250,10 +252,13 @@ def stream(
     paced: bool = True,
     sent_log: list[KeypointMessage] | None = None,
     token: str | None = None,
+    stop: threading.Event | None = None,
 ) -> StreamStats:
     """Send messages to `url`, sleeping to honour their t when `paced`; collects error replies.
 
     sent_log: if given, every sent message is appended (kept on Ctrl-C too).
+    stop:     once set, no further message is sent and the connection is closed normally (the
+              pacing sleep wakes on it); `main` sets it from Ctrl-C.
     token:    the session token, sent as `Authorization: Bearer`; a token in the URL's query
               (`?token=`) is used as it is (giving both, different, is an error).
     """
@@ -293,10 +298,14 @@ def stream(
         t_start, t_first = time.monotonic(), None
         try:
             for msg in messages:
+                if stop is not None and stop.is_set():
+                    break
                 if paced:
                     t_first = msg.t if t_first is None else t_first
                     delay = t_start + (msg.t - t_first) - time.monotonic()
-                    if delay > 0:
+                    if delay > 0 and stop is not None and stop.wait(delay):
+                        break
+                    if delay > 0 and stop is None:
                         time.sleep(delay)
                 ws.send(msg.to_json())
                 sent += 1
@@ -353,25 +362,45 @@ def describe(cfg: Config) -> str:
 
 def main(cfg: Config) -> int:
     """Exit status: 0 when everything was sent (or Ctrl-C stopped it), 1 when the server rejected
-    messages, 2 when the client could not run or connect."""
+    messages, 2 when the client could not run or connect.
+
+    Ctrl-C sets a stop flag that the send loop checks between messages, so the websocket is closed
+    by its own handshake rather than interrupted inside the library (an interrupt there could leave
+    its lock held and the close waiting forever); a second Ctrl-C interrupts at once."""
     sent: list[KeypointMessage] = []
     stats = None
+    stop = threading.Event()
+
+    def on_sigint(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         messages, paced = _source(cfg)
         print(f"keypoints: streaming {describe(cfg)} to {redact(cfg.url)}", flush=True)
-        stats = stream(cfg.url, messages, paced=paced, sent_log=sent, token=cfg.token)
+        stats = stream(cfg.url, messages, paced=paced, sent_log=sent, token=cfg.token, stop=stop)
     except KeypointClientError as exc:
         print(f"keypoints: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # the studio holds the hand once the stream goes quiet
+    except KeyboardInterrupt:  # a second Ctrl-C
+        stop.set()
+        stats = None
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        if cfg.save is not None and sent:
+            save_sequence(cfg.save, sent)
+            print(f"keypoints: saved {len(sent)} messages to {cfg.save}")
+    if stop.is_set():  # the studio holds the hand once the stream goes quiet
         print(
             f"keypoints: stopped by Ctrl-C after sending {len(sent)} messages to {redact(cfg.url)}",
             flush=True,
         )
-    finally:
-        if cfg.save is not None and sent:
-            save_sequence(cfg.save, sent)
-            print(f"keypoints: saved {len(sent)} messages to {cfg.save}")
+        return 1 if stats is not None and stats.errors else 0
     if stats is None:
         return 0
     print(f"keypoints: sent {stats.sent} messages to {redact(cfg.url)}, {len(stats.errors)} rejected")
