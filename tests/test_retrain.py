@@ -258,8 +258,14 @@ def test_cancel_stops_the_run_and_offers_its_best_checkpoint(tmp_path):
 def test_a_run_killed_from_outside_says_so_and_still_offers_its_best(tmp_path):
     paths = synthetic_episodes(tmp_path / "eps", n=5)
     job = RetrainManager(SPEC, tmp_path / "retrain", epochs=5000, extra_args=TINY)
-    job.start(paths)
-    wait_for(job, lambda s: s.progress is not None and s.progress.done >= 1, 120, "an epoch")
+    run_dir = job.start(paths)
+    # an epoch reported and its best checkpoint on disk (the progress line comes before the save)
+    wait_for(
+        job,
+        lambda s: s.progress is not None and s.progress.done >= 1 and (run_dir / "best.pt").exists(),
+        120,
+        "an epoch and its best.pt",
+    )
     job.proc.send_signal(signal.SIGTERM)  # not our Cancel: someone else ended it
     status = wait_for(job, lambda s: not s.active, 30, "the run to end")
     assert status.state == "failed" and status.offer is not None
