@@ -303,10 +303,11 @@ def stream(
                 if paced:
                     t_first = msg.t if t_first is None else t_first
                     delay = t_start + (msg.t - t_first) - time.monotonic()
-                    if delay > 0 and stop is not None and stop.wait(delay):
-                        break
-                    if delay > 0 and stop is None:
-                        time.sleep(delay)
+                    if delay > 0:
+                        if stop is None:
+                            time.sleep(delay)
+                        elif stop.wait(delay):
+                            break
                 ws.send(msg.to_json())
                 sent += 1
                 if sent_log is not None:
@@ -386,9 +387,8 @@ def main(cfg: Config) -> int:
     except KeypointClientError as exc:
         print(f"keypoints: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # a second Ctrl-C
+    except KeyboardInterrupt:  # a second Ctrl-C (stats stays None)
         stop.set()
-        stats = None
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
